@@ -1,0 +1,299 @@
+"""Scene configs: kw-only dataclasses loaded from TOML, and the built-in scene registry.
+
+A scene config names a scene, its geodetic origin and area, its image sources and the build options.
+The format is documented in docs/CONFIG.md; every field below carries its default and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A scene config that cannot be used; the message names the file and the key."""
+
+
+@dataclass(kw_only=True)
+class Origin:
+    lat: float  # WGS84 latitude of the ENU origin, degrees
+    lon: float  # WGS84 longitude of the ENU origin, degrees
+    alt: float = 0.0  # ellipsoidal height of the origin, metres
+
+
+@dataclass(kw_only=True)
+class Area:
+    """The area of interest around the origin: a radius, or an explicit lon/lat bounding box."""
+
+    radius_m: float | None = 150.0  # metres around the origin
+    bbox: list[float] | None = None  # [min_lon, min_lat, max_lon, max_lat], degrees (overrides radius)
+
+
+@dataclass(kw_only=True)
+class SourceConfig:
+    kind: str  # a key of histscene.sources.SOURCES: demo, local, mapillary, europeana, commons
+    role: str = "both"  # contemporary, historic, or both (the demo and local sources provide both)
+    options: dict[str, Any] = field(default_factory=dict)  # source-specific, parsed by the source
+
+
+@dataclass(kw_only=True)
+class ReconstructConfig:
+    max_image_size: int = 1024  # px, long side for SIFT extraction (COLMAP's default is 3200; 1024 is ample)
+    max_num_features: int = 4096  # SIFT features per image
+    pairing: str = "auto"  # auto | exhaustive | spatial | sequential | retrieval
+    exhaustive_max_images: int = 120  # 'auto' goes exhaustive up to this many images (measured: benchmark/)
+    spatial_neighbours: int = 25  # GPS neighbours per image for spatial pairing
+    spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart
+    retrieval_neighbours: int = 15  # extra pairs per image from global-descriptor retrieval
+    num_threads: int = -1  # -1: all cores
+    seed: int = 0  # COLMAP random seed, for deterministic mapping
+    camera_model: str = "SIMPLE_RADIAL"  # per-image camera model for contemporary images
+
+
+@dataclass(kw_only=True)
+class AlignConfig:
+    ransac_threshold_m: float = 4.0  # GPS noise of phones/street-level rigs is a few metres
+    max_median_residual_m: float = 5.0  # quality gate: median GPS residual after alignment
+    min_inliers: int = 5  # quality gate: GPS positions consistent with the Sim3
+    use_altitude: bool = False  # GPS altitude is too noisy for most sources; fit on a 2-D-weighted gravity
+    camera_height_m: float = 1.6  # assumed height above ground for street-level images without altitude
+
+
+@dataclass(kw_only=True)
+class RegisterConfig:
+    preprocess: str = "clahe"  # none | clahe: contrast normalisation for grey, low-contrast scans
+    clahe_clip: float = 3.0  # CLAHE clip limit (OpenCV units)
+    max_image_size: int = 1600  # px: historic photos get more resolution than contemporary ones
+    max_num_features: int = 8192  # historic photos get more features
+    top_k: int = 20  # contemporary images to match each historic image against (global retrieval)
+    ratio_test: float = 0.85  # Lowe ratio; relaxed, then strict geometric verification
+    max_error_px: float = 8.0  # PnP-RANSAC inlier threshold, px (at full resolution)
+    min_inliers: int = 30  # acceptance rule: absolute minimum of PnP inliers
+    min_inlier_ratio: float = 0.2  # acceptance rule: inliers / 2D-3D correspondences
+    max_rmse_px: float = 3.0  # acceptance rule: reprojection RMSE of the inliers
+    max_height_m: float = 120.0  # acceptance rule: camera height above the scene's ground (ENU z)
+    min_height_m: float = -5.0  # acceptance rule: not below ground
+    naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
+
+
+@dataclass(kw_only=True)
+class FilterConfig:
+    alpha: float = 1.5  # paper Sec. 3.2: keep if nearest-historic distance <= alpha * max historic pairwise
+    embedder: str = "clip"  # a key of histscene.features.EMBEDDERS; falls back offline with a warning
+
+
+@dataclass(kw_only=True)
+class NeuralConfig:
+    preset: str = "cpu"  # tiny | cpu | full (see histscene.neural)
+
+
+@dataclass(kw_only=True)
+class BuildConfig:
+    stages: list[str] = field(
+        default_factory=lambda: ["ingest", "reconstruct", "align", "register", "split", "audit"]
+    )  # stages that `histscene build` runs, in order (optional ones: filter, validate, neural)
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    neural: NeuralConfig = field(default_factory=NeuralConfig)
+
+
+@dataclass(kw_only=True)
+class SceneConfig:
+    name: str  # folder-safe scene name: [a-z0-9-]
+    title: str = ""  # human-readable name
+    origin: Origin  # geodetic origin of the scene's ENU frame
+    area: Area = field(default_factory=Area)
+    historic_before_year: int | None = 1960  # date cut-off for "historic" sources
+    sources: list[SourceConfig] = field(default_factory=list)
+    build: BuildConfig = field(default_factory=BuildConfig)
+
+    def source(self, kind: str) -> SourceConfig | None:
+        return next((s for s in self.sources if s.kind == kind), None)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self, *parts: str) -> str:
+        """Short hash of (a part of) the config, to tell whether a finished stage is still valid."""
+        data = self.to_dict()
+        for p in parts:
+            data = data[p] if isinstance(data, dict) and p in data else getattr(data, p)
+        return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _convert(tp, value, where: str):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        return from_dict(tp, value, where)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(args[0], value, where)
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__}")
+        (arg,) = typing.get_args(tp) or (Any,)
+        return [_convert(arg, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls, data: dict, where: str = "config"):
+    """Build a kw-only dataclass from a dict, with errors that name the offending key."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(fields)}")
+    kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    missing = [
+        n
+        for n, f in fields.items()
+        if n not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        raise ConfigError(f"{where}: missing required key(s) {missing}")
+    return cls(**kwargs)
+
+
+def parse_scene_config(data: dict, where: str) -> SceneConfig:
+    """A SceneConfig from the TOML document's dict (``[scene]`` table plus ``[[sources]]``, ``[build]``)."""
+    data = dict(data)
+    scene = dict(data.pop("scene", {}))
+    scene.update(data)  # [[sources]] and [build] sit at top level
+    cfg = from_dict(SceneConfig, scene, where)
+    validate(cfg, where)
+    return cfg
+
+
+def validate(cfg: SceneConfig, where: str) -> None:
+    import re
+
+    if not re.fullmatch(r"[a-z0-9][a-z0-9-]*", cfg.name):
+        raise ConfigError(f"{where}: scene.name {cfg.name!r} must be lower-case letters, digits and '-'")
+    if not (-90 <= cfg.origin.lat <= 90 and -180 <= cfg.origin.lon <= 180):
+        raise ConfigError(f"{where}: scene.origin ({cfg.origin.lat}, {cfg.origin.lon}) is not a valid lat/lon")
+    if cfg.area.bbox is not None:
+        if len(cfg.area.bbox) != 4:
+            raise ConfigError(f"{where}: scene.area.bbox must be [min_lon, min_lat, max_lon, max_lat]")
+        x0, y0, x1, y1 = cfg.area.bbox
+        if not (x0 < x1 and y0 < y1):
+            raise ConfigError(
+                f"{where}: scene.area.bbox {cfg.area.bbox} is impossible: need min_lon < max_lon and "
+                "min_lat < max_lat"
+            )
+        if not (x0 <= cfg.origin.lon <= x1 and y0 <= cfg.origin.lat <= y1):
+            raise ConfigError(f"{where}: scene.origin lies outside scene.area.bbox {cfg.area.bbox}")
+    elif cfg.area.radius_m is not None and cfg.area.radius_m <= 0:
+        raise ConfigError(f"{where}: scene.area.radius_m must be positive, got {cfg.area.radius_m}")
+    for i, s in enumerate(cfg.sources):
+        if s.role not in ("contemporary", "historic", "both"):
+            raise ConfigError(f"{where}: sources[{i}].role {s.role!r} must be contemporary, historic or both")
+
+
+def load_config(path: str | Path) -> SceneConfig:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such scene config") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    return parse_scene_config(data, str(path))
+
+
+def builtin_scenes() -> dict[str, Path]:
+    """Built-in scene configs shipped in histscene/scenes/*.toml, by name."""
+    folder = resources.files("histscene") / "scenes"
+    return {Path(p.name).stem: Path(str(p)) for p in folder.iterdir() if p.name.endswith(".toml")}
+
+
+def get_scene_config(name_or_path: str) -> SceneConfig:
+    """A built-in scene by name, or a config file by path."""
+    scenes = builtin_scenes()
+    if name_or_path in scenes:
+        return load_config(scenes[name_or_path])
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return load_config(p)
+    raise ConfigError(
+        f"unknown scene {name_or_path!r}: not a built-in scene ({', '.join(sorted(scenes))}) nor a config file"
+    )
+
+
+def dump_toml(cfg: SceneConfig) -> str:
+    """Serialise a config back to TOML (the resolved config saved next to the outputs)."""
+    d = cfg.to_dict()
+    scene = {k: v for k, v in d.items() if k not in ("sources", "build")}
+    out: list[str] = []
+
+    def emit_table(prefix: str, table: dict) -> None:
+        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+        subs = {k: v for k, v in table.items() if isinstance(v, dict)}
+        out.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            if v is not None:
+                out.append(f"{k} = {_toml_value(v)}")
+        out.append("")
+        for k, v in subs.items():
+            emit_table(f"{prefix}.{k}", v)
+
+    emit_table("scene", scene)
+    for s in d["sources"]:
+        out.append("[[sources]]")
+        out.append(f"kind = {_toml_value(s['kind'])}")
+        out.append(f"role = {_toml_value(s['role'])}")
+        if s["options"]:
+            out.append("[sources.options]")
+            for k, v in s["options"].items():
+                out.append(f"{k} = {_toml_value(v)}")
+        out.append("")
+    emit_table("build", d["build"])
+    return "\n".join(out)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items() if x is not None) + " }"
+    raise TypeError(f"cannot write {v!r} as TOML")

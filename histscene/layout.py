@@ -1,0 +1,270 @@
+"""The scene folder: the one place that knows every artefact's path.
+
+A scene folder lives at ``<root>/<scene name>/``. ``root`` comes from ``--root``, else the environment
+variable ``HISTSCENE_ROOT``, else ``./histscene-data``. See docs/CONTRACTS.md for every file's format.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT_ENV = "HISTSCENE_ROOT"
+DEFAULT_ROOT = "histscene-data"
+ROLES = ("contemporary", "historic")
+
+
+def resolve_root(root: str | os.PathLike | None = None) -> Path:
+    """The parent folder of all scene folders."""
+    if root is not None:
+        return Path(root)
+    return Path(os.environ.get(ROOT_ENV, DEFAULT_ROOT))
+
+
+@dataclass(frozen=True)
+class SceneLayout:
+    """Every path of one scene folder. Stages read and write only through these properties."""
+
+    dir: Path
+
+    @classmethod
+    def of(cls, name: str, root: str | os.PathLike | None = None) -> SceneLayout:
+        return cls(resolve_root(root) / name)
+
+    @property
+    def name(self) -> str:
+        return self.dir.name
+
+    # --- configuration and bookkeeping
+    @property
+    def config(self) -> Path:
+        """The resolved scene config (TOML) the folder was built with."""
+        return self.dir / "config.toml"
+
+    @property
+    def stages_dir(self) -> Path:
+        return self.dir / "stages"
+
+    def stage_marker(self, stage: str) -> Path:
+        """JSON written when a stage completes: its config digest, time taken, summary."""
+        return self.stages_dir / f"{stage}.done.json"
+
+    @property
+    def log(self) -> Path:
+        return self.dir / "build.log"
+
+    # --- ingest
+    def manifest(self, role: str) -> Path:
+        """Parquet, one row per image of that role (columns: docs/CONTRACTS.md#manifests)."""
+        return self.dir / "manifests" / f"{role}.parquet"
+
+    def images_dir(self, role: str) -> Path:
+        return self.dir / "images" / role
+
+    @property
+    def ingest_report(self) -> Path:
+        """Images that were rejected at ingest, with reasons (JSON)."""
+        return self.dir / "manifests" / "rejected.json"
+
+    # --- demo ground truth (the builder's stages never read it; only the audit does)
+    @property
+    def truth_dir(self) -> Path:
+        return self.dir / "demo_truth"
+
+    @property
+    def truth_cameras(self) -> Path:
+        """Parquet: every demo image's exact pose, intrinsics and landmark visibility."""
+        return self.truth_dir / "cameras.parquet"
+
+    @property
+    def truth_scene(self) -> Path:
+        """JSON: the demo's geometry (primitives) so checks can measure distances to true surfaces."""
+        return self.truth_dir / "scene.json"
+
+    # --- reconstruct
+    @property
+    def sfm_dir(self) -> Path:
+        return self.dir / "sfm"
+
+    @property
+    def database(self) -> Path:
+        return self.sfm_dir / "database.db"
+
+    @property
+    def pairs(self) -> Path:
+        return self.sfm_dir / "pairs.txt"
+
+    @property
+    def model_dir(self) -> Path:
+        """The largest SfM model in its own (arbitrary) frame, COLMAP binary."""
+        return self.sfm_dir / "model"
+
+    @property
+    def reconstruct_report(self) -> Path:
+        return self.sfm_dir / "reconstruct.json"
+
+    # --- align
+    @property
+    def enu_model_dir(self) -> Path:
+        """The same model transformed into the scene ENU frame (metres), COLMAP binary."""
+        return self.sfm_dir / "model_enu"
+
+    @property
+    def alignment(self) -> Path:
+        """JSON: ``enu_from_model`` Sim3, residuals (m), inlier count, quality gate, ``metric`` flag."""
+        return self.dir / "alignment.json"
+
+    # --- register
+    @property
+    def registration(self) -> Path:
+        """Parquet: per historic image status, cam_from_world (ENU), intrinsics, matches, inliers, RMSE."""
+        return self.dir / "registration" / "historic.parquet"
+
+    @property
+    def registration_work(self) -> Path:
+        """Per-image partial results so an interrupted registration resumes."""
+        return self.dir / "registration" / "work"
+
+    @property
+    def registration_report(self) -> Path:
+        return self.dir / "registration" / "report.json"
+
+    # --- validate-poses and review
+    @property
+    def validation_dir(self) -> Path:
+        return self.dir / "validation"
+
+    @property
+    def validation(self) -> Path:
+        """Parquet: per image diagnostics (gradient NCC, Edge F1, grey SSIM, reprojection counts)."""
+        return self.validation_dir / "diagnostics.parquet"
+
+    @property
+    def overlays_dir(self) -> Path:
+        return self.validation_dir / "overlays"
+
+    @property
+    def review_page(self) -> Path:
+        return self.validation_dir / "review.html"
+
+    @property
+    def decisions(self) -> Path:
+        """JSON: accept / reject per historic image id, with who decided (person or pre-screen)."""
+        return self.validation_dir / "decisions.json"
+
+    # --- features and targets
+    @property
+    def feature_cache_dir(self) -> Path:
+        return self.dir / "features"
+
+    @property
+    def targets_dir(self) -> Path:
+        return self.dir / "targets"
+
+    @property
+    def targets(self) -> Path:
+        """Parquet: per contemporary image its nearest-historic distance and kept flag."""
+        return self.targets_dir / "selection.parquet"
+
+    @property
+    def targets_report(self) -> Path:
+        return self.targets_dir / "report.json"
+
+    # --- neural scene
+    @property
+    def neural_dir(self) -> Path:
+        return self.dir / "neural"
+
+    @property
+    def neural_checkpoint(self) -> Path:
+        return self.neural_dir / "tensorf.pt"
+
+    @property
+    def ray_cache(self) -> Path:
+        return self.neural_dir / "rays.npz"
+
+    # --- splits, ground truth, stats, audit
+    @property
+    def splits(self) -> Path:
+        """JSON: {test, train, targets}: lists of image ids, plus how each was decided."""
+        return self.dir / "splits.json"
+
+    def ground_truth(self, split: str = "test") -> Path:
+        """JSON read by the evaluator: per ``<scene>/<image id>`` the reference cam_from_world (ENU)."""
+        return self.dir / "gt" / f"{split}.json"
+
+    @property
+    def stats(self) -> Path:
+        """JSON: the scene's Table 1 row."""
+        return self.dir / "stats.json"
+
+    @property
+    def audit(self) -> Path:
+        """JSON: demo only: reconstruction and registration errors against the exact truth."""
+        return self.dir / "audit.json"
+
+    # --- helpers
+    def rel(self, path: Path) -> str:
+        """A path relative to the scene folder, as stored in manifests."""
+        return Path(path).relative_to(self.dir).as_posix()
+
+    def abs(self, rel_path: str) -> Path:
+        return self.dir / rel_path
+
+
+# --------------------------------------------------------------------------- atomic writes
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None):
+    """Yield a temporary path next to ``path``; rename it over ``path`` only if the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix or ".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_json(path: str | os.PathLike, data: Any) -> None:
+    """Write JSON atomically (never a half-written file)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+
+
+def write_parquet(path: str | os.PathLike, frame) -> None:
+    """Write a pandas DataFrame to Parquet atomically."""
+    with atomic_path(path, suffix=".parquet") as tmp:
+        frame.to_parquet(tmp, index=False)
+
+
+def _json_default(obj):
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
