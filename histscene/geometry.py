@@ -68,9 +68,7 @@ def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def look_at_cam_from_world(
-    centre: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)
-) -> Pose:
+def look_at_cam_from_world(centre: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> Pose:
     """OpenCV camera at ``centre`` looking at ``target`` with image-up close to world ``up`` (no roll)."""
     centre = np.asarray(centre, float)
     f = np.asarray(target, float) - centre
@@ -303,3 +301,52 @@ def enu_to_geodetic(enu: np.ndarray, origin: tuple[float, float, float]) -> np.n
     """ENU metres (..., 3) about ``origin`` back to WGS84 (lat°, lon°, alt m)."""
     ecef = np.asarray(enu, float) @ _enu_rotation(origin[0], origin[1]) + geodetic_to_ecef(*origin)
     return ecef_to_geodetic(ecef)
+
+
+# --------------------------------------------------------------------------- pycolmap interop
+
+
+def pose_from_rigid3d(rigid) -> Pose:
+    """A pycolmap ``Rigid3d`` (cam_from_world; its quaternion is stored x, y, z, w) as a Pose."""
+    return Pose(np.asarray(rigid.rotation.matrix(), float), np.asarray(rigid.translation, float))
+
+
+def sim3_to_pycolmap(sim: Sim3):
+    import pycolmap
+
+    return pycolmap.Sim3d(
+        sim.scale, pycolmap.Rotation3d(np.asarray(sim.rotation, float)), np.asarray(sim.translation, float)
+    )
+
+
+def up_from_cameras(world_from_cam_rotations: np.ndarray) -> tuple[np.ndarray, float]:
+    """World 'up' from upright cameras: each camera's x axis (right) is horizontal when it has no roll.
+
+    Input: (N, 3, 3) cam_from_world rotations. Returns (unit up vector in the world frame, RMS of the x axes'
+    component along it — the mean |sin(roll)|-like residual, 0 for perfectly upright cameras). The sign is chosen
+    so that the cameras' y axes (image down) point, on average, against it.
+    """
+    r = np.asarray(world_from_cam_rotations, float)
+    x_axes = r[:, 0, :]  # rows of cam_from_world = camera axes in world coordinates
+    y_axes = r[:, 1, :]
+    _, s, vt = np.linalg.svd(x_axes, full_matrices=False)
+    up = vt[-1]
+    if np.dot(up, y_axes.mean(0)) > 0:
+        up = -up
+    return up / np.linalg.norm(up), float(s[-1] / np.sqrt(len(r)))
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking unit vector a onto unit vector b (handles the antipodal case)."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if c < -1 + 1e-12:
+        axis = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)

@@ -1,0 +1,182 @@
+"""Stage *audit* (demo scenes only): how far the dataset's ground truth is from the exact truth.
+
+The demo knows every image's true pose (``demo_truth/cameras.parquet``). After the GPS alignment to ENU, this
+stage compares the reconstruction and every registered historic pose with the truth and writes
+``audit.json``: contemporary registered %, historic registered % (of those that see the landmark), median and
+90th-percentile rotation (°) and camera-centre (m) errors, false registrations beyond (5°, 2 m), and the
+alignment residual. Errors are also given after a best-fit Sim3 of the model onto the truth, which separates
+registration error from GPS-alignment error. The scene extent used for relative errors is the diagonal of the
+bounding box of all true camera centres and of the monument (metres).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+
+from histscene.build.align import read_alignment
+from histscene.build.ingest import read_manifest
+from histscene.build.reconstruct import load_model
+from histscene.build.register import read_registration
+from histscene.config import SceneConfig
+from histscene.geometry import Pose, pose_from_rigid3d, rotation_angle_deg, umeyama
+from histscene.layout import SceneLayout, write_json
+
+log = logging.getLogger("histscene.audit")
+
+FALSE_REGISTRATION = (
+    5.0,
+    2.0,
+)  # (degrees, metres): a registered pose worse than this is a false registration
+
+
+def _errors(est: dict[str, Pose], truth: dict[str, Pose]) -> pd.DataFrame:
+    ids = sorted(set(est) & set(truth))
+    if not ids:
+        return pd.DataFrame(columns=["image_id", "rot_deg", "centre_m"])
+    r_e = np.stack([est[i].rotation for i in ids])
+    r_t = np.stack([truth[i].rotation for i in ids])
+    c_e = np.stack([est[i].centre for i in ids])
+    c_t = np.stack([truth[i].centre for i in ids])
+    return pd.DataFrame(
+        {
+            "image_id": ids,
+            "rot_deg": rotation_angle_deg(r_e, r_t),
+            "centre_m": np.linalg.norm(c_e - c_t, axis=1),
+        }
+    )
+
+
+def _stats(err: pd.DataFrame, extent: float) -> dict:
+    if len(err) == 0:
+        return {"n": 0}
+    return {
+        "n": len(err),
+        "rotation_deg": {"median": float(err.rot_deg.median()), "p90": float(err.rot_deg.quantile(0.9))},
+        "centre_m": {"median": float(err.centre_m.median()), "p90": float(err.centre_m.quantile(0.9))},
+        "centre_pct_of_extent": {
+            "median": float(100 * err.centre_m.median() / extent),
+            "p90": float(100 * err.centre_m.quantile(0.9) / extent),
+        },
+    }
+
+
+def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
+    if not layout.truth_cameras.exists():
+        log.info("audit: no demo truth in this scene folder (only the demo has exact truth): skipped")
+        return {"skipped": "no demo truth"}
+    truth_df = pd.read_parquet(layout.truth_cameras)
+    truth = {
+        r.image_id: Pose.from_qt([r.qw, r.qx, r.qy, r.qz], [r.tx, r.ty, r.tz]) for r in truth_df.itertuples()
+    }
+    alignment = read_alignment(layout)
+    model = load_model(layout, frame="enu")
+    contemporary = read_manifest(layout, "contemporary").set_index("path")
+    reg = read_registration(layout)
+
+    cont_est = {}
+    for image in model.images.values():
+        if image.has_pose and image.name in contemporary.index:
+            cont_est[contemporary.loc[image.name, "image_id"]] = pose_from_rigid3d(image.cam_from_world())
+    hist_est = {
+        r.image_id: Pose.from_qt([r.qw, r.qx, r.qy, r.qz], [r.tx, r.ty, r.tz])
+        for r in reg[reg.status == "registered"].itertuples()
+    }
+    centres = np.stack([p.centre for p in truth.values()])
+    lo, hi = centres.min(0), centres.max(0)
+    extent = float(np.linalg.norm(np.maximum(hi, 1.0) - np.minimum(lo, -1.0)))
+
+    role = truth_df.set_index("image_id")["role"]
+    sees = truth_df.set_index("image_id")["sees_landmark"].astype(bool)
+    n_cont = int((role == "contemporary").sum())
+    hist_seeing = [i for i in role.index if role[i] == "historic" and sees[i]]
+    hist_reg_seeing = [i for i in hist_seeing if i in hist_est]
+
+    # errors in the GPS-aligned ENU frame (what the dataset publishes) ...
+    err_c = _errors(cont_est, truth)
+    err_h = _errors(hist_est, truth)
+    # ... and after a best-fit Sim3 of the model onto the truth (registration error alone)
+    ids = sorted(cont_est)
+    best = umeyama(np.stack([cont_est[i].centre for i in ids]), np.stack([truth[i].centre for i in ids]))
+    fit_c = _errors({i: best.transform_pose(p) for i, p in cont_est.items()}, truth)
+    fit_h = _errors({i: best.transform_pose(p) for i, p in hist_est.items()}, truth)
+    false_reg = err_h[(err_h.rot_deg > FALSE_REGISTRATION[0]) | (err_h.centre_m > FALSE_REGISTRATION[1])]
+
+    report = {
+        "frame": "ENU (metres), after the GPS alignment",
+        "pose_convention": "cam_from_world, OpenCV axes",
+        "scene_extent_m": extent,
+        "metric": bool(alignment["metric"]),
+        "alignment_residual_m": alignment.get("residual_horizontal_m"),
+        "alignment_error_vs_truth": {
+            "scale_error_pct": float(100 * (best.scale - 1.0)),
+            "rotation_deg": float(rotation_angle_deg(best.rotation, np.eye(3))),
+            "translation_m": float(np.linalg.norm(best.translation)),
+        },
+        "contemporary": {
+            "images": n_cont,
+            "registered": len(cont_est),
+            "registered_pct": 100.0 * len(cont_est) / max(n_cont, 1),
+            "errors_enu": _stats(err_c, extent),
+            "errors_after_best_sim3": _stats(fit_c, extent),
+        },
+        "historic": {
+            "images": int((role == "historic").sum()),
+            "see_landmark": len(hist_seeing),
+            "registered": len(hist_est),
+            "registered_seeing_landmark": len(hist_reg_seeing),
+            "registered_pct_of_seeing": 100.0 * len(hist_reg_seeing) / max(len(hist_seeing), 1),
+            "errors_enu": _stats(err_h, extent),
+            "errors_after_best_sim3": _stats(fit_h, extent),
+            "false_registrations": {
+                "threshold": {"rotation_deg": FALSE_REGISTRATION[0], "centre_m": FALSE_REGISTRATION[1]},
+                "count": len(false_reg),
+                "image_ids": false_reg.image_id.tolist(),
+            },
+            "per_image": err_h.round(4).to_dict(orient="records"),
+        },
+    }
+    write_json(layout.audit, report)
+    return {k: v for k, v in report.items() if k != "historic"} | {
+        "historic": {k: v for k, v in report["historic"].items() if k != "per_image"}
+    }
+
+
+def format_audit(report: dict) -> str:
+    """The audit as a short human-readable block (every number with its unit and frame)."""
+    if "contemporary" not in report:
+        return "audit: skipped (no demo truth)"
+    c, h = report["contemporary"], report["historic"]
+    lines = [
+        "Audit against the demo's exact truth (ENU frame, metres; after GPS alignment)",
+        f"  contemporary registered : {c['registered']}/{c['images']} ({c['registered_pct']:.1f} %)",
+        f"  historic registered     : {h['registered_seeing_landmark']}/{h['see_landmark']} of those seeing the "
+        f"landmark ({h['registered_pct_of_seeing']:.1f} %); {h['registered']} registered in all",
+    ]
+    for label, key in (("contemporary", c), ("historic", h)):
+        e = key["errors_enu"]
+        if e.get("n"):
+            lines.append(
+                f"  {label:<12} error     : rotation median {e['rotation_deg']['median']:.3f}° / p90 "
+                f"{e['rotation_deg']['p90']:.3f}°, centre median {e['centre_m']['median']:.3f} m / p90 "
+                f"{e['centre_m']['p90']:.3f} m ({e['centre_pct_of_extent']['median']:.2f} % of the "
+                f"{report['scene_extent_m']:.0f} m extent)"
+            )
+    r = report.get("alignment_residual_m") or {}
+    if r:
+        lines.append(
+            f"  alignment residual      : median {r['median']:.2f} m, p90 {r['p90']:.2f} m (GPS vs model, horizontal)"
+        )
+    a = report["alignment_error_vs_truth"]
+    lines.append(
+        f"  alignment vs truth      : rotation {a['rotation_deg']:.3f}°, translation {a['translation_m']:.2f} m, "
+        f"scale {a['scale_error_pct']:+.2f} %"
+    )
+    fr = h["false_registrations"]
+    lines.append(
+        f"  false registrations     : {fr['count']} beyond ({fr['threshold']['rotation_deg']}°, "
+        f"{fr['threshold']['centre_m']} m)"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,121 @@
+"""``histscene build``: resolve a scene, run its pipeline, print where everything is."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from histscene.build.pipeline import build
+from histscene.config import (
+    ConfigError,
+    Origin,
+    SceneConfig,
+    SourceConfig,
+    builtin_scenes,
+    get_scene_config,
+    load_config,
+)
+from histscene.layout import SceneLayout, resolve_root
+
+log = logging.getLogger("histscene.build")
+
+
+def local_scene_config(name: str, *, contemporary: Path, historic: Path, gps: Path | None) -> SceneConfig:
+    """A scene config for a user's own folders; the ENU origin is the mean GPS position when there is one."""
+    from histscene.sources.local import read_gps
+
+    origin = Origin(lat=0.0, lon=0.0, alt=0.0)
+    if gps is not None:
+        g = read_gps(Path(gps))
+        origin = Origin(lat=float(np.mean(g["lat"])), lon=float(np.mean(g["lon"])), alt=0.0)
+    options = {"contemporary": str(Path(contemporary).resolve()), "historic": str(Path(historic).resolve())}
+    if gps is not None:
+        options["gps"] = str(Path(gps).resolve())
+    return SceneConfig(
+        name=name,
+        title=f"{name} (own photos{'' if gps else ', no GPS: non-metric'})",
+        origin=origin,
+        sources=[SourceConfig(kind="local", role="both", options=options)],
+    )
+
+
+def resolve_scene(
+    scene: str,
+    *,
+    root=None,
+    contemporary: Path | None = None,
+    historic: Path | None = None,
+    gps: Path | None = None,
+) -> SceneConfig:
+    if contemporary is not None or historic is not None:
+        if contemporary is None or historic is None:
+            raise ConfigError("own photos need both --contemporary DIR and --historic DIR")
+        return local_scene_config(scene, contemporary=contemporary, historic=historic, gps=gps)
+    if scene not in builtin_scenes() and not scene.endswith(".toml"):
+        saved = SceneLayout.of(scene, root).config
+        if saved.exists():  # a scene built earlier from own folders: reuse its resolved config
+            return load_config(saved)
+    return get_scene_config(scene)
+
+
+def build_scene(
+    scene: str,
+    *,
+    root=None,
+    overwrite: bool = False,
+    only: list[str] | None = None,
+    stages: list[str] | None = None,
+    contemporary: Path | None = None,
+    historic: Path | None = None,
+    gps: Path | None = None,
+    naive: bool = False,
+) -> dict:
+    """Build one scene folder under ``root`` and print a summary; returns {stage: summary}."""
+    cfg = resolve_scene(scene, root=root, contemporary=contemporary, historic=historic, gps=gps)
+    if naive:
+        cfg.build.register = dataclasses.replace(cfg.build.register, naive=True)
+    layout = SceneLayout(resolve_root(root) / cfg.name)
+    t0 = time.perf_counter()
+    print(f"histscene build {cfg.name} -> {layout.dir}")
+    results = build(cfg, layout, stages=stages, overwrite=overwrite, only=only)
+    total = time.perf_counter() - t0
+    print()
+    print(f"{'stage':<12} {'time (s)':>9} {'peak RSS (MiB)':>15}")
+    for r in results:
+        print(f"{r.stage:<12} {'skipped' if r.skipped else f'{r.seconds:9.1f}':>9} {r.peak_rss_mb:15.0f}")
+    print(f"{'total':<12} {total:9.1f}")
+    summaries = {r.stage: r.summary for r in results}
+    if "audit" in summaries and layout.audit.exists():
+        from histscene.build.audit import format_audit
+        from histscene.layout import read_json
+
+        print()
+        print(format_audit(read_json(layout.audit)))
+    if layout.stats.exists():
+        from histscene.layout import read_json
+
+        s = read_json(layout.stats)
+        print()
+        print(
+            f"Dataset: {s['contemporary']} contemporary, {s['historic']} historic, test {s['test']}, "
+            f"train {s['train']}, targets {s['targets']}"
+            + ("" if s["metric"] else "  [NON-METRIC: model units]")
+        )
+    print()
+    print("Outputs:")
+    for label, path in (
+        ("manifests", layout.manifest("contemporary").parent),
+        ("SfM model (ENU)", layout.enu_model_dir),
+        ("alignment", layout.alignment),
+        ("registration", layout.registration),
+        ("splits", layout.splits),
+        ("ground truth", layout.ground_truth("test")),
+        ("audit", layout.audit),
+    ):
+        if path.exists():
+            print(f"  {label:<16} {path}")
+    return summaries

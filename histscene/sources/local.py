@@ -1,0 +1,143 @@
+"""The ``local`` source: a user's own folders of contemporary and historic photographs.
+
+Options (``[sources.options]`` or ``histscene build NAME --contemporary DIR --historic DIR [--gps FILE]``):
+``contemporary`` and ``historic`` folders, and an optional ``gps`` CSV with one row per contemporary image
+(columns ``image`` (file name), ``lat``, ``lon``, optional ``alt``, ``heading_deg``; common aliases accepted).
+Without GPS the scene is built but cannot be metric: every later number says so.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from histscene.build.images import IMAGE_SUFFIXES, sha256_file
+from histscene.config import SceneConfig, SourceConfig, from_dict
+from histscene.layout import SceneLayout, atomic_path
+
+log = logging.getLogger("histscene.sources.local")
+
+_ALIASES = {
+    "image": ("image", "name", "file", "filename", "image_name"),
+    "lat": ("lat", "latitude"),
+    "lon": ("lon", "lng", "long", "longitude"),
+    "alt": ("alt", "altitude", "height"),
+    "compass_deg": ("heading_deg", "heading", "compass", "compass_deg", "compass_angle"),
+}
+
+
+@dataclass(kw_only=True)
+class LocalOptions:
+    contemporary: str | None = None  # folder of contemporary photos (street-level, phone, ...)
+    historic: str | None = None  # folder of historic photos (scans, postcards, ...)
+    gps: str | None = None  # CSV of contemporary GPS positions (WGS84); without it the scene is non-metric
+    copy: bool = True  # copy files into the scene folder (so the scene folder is self-contained)
+
+
+def safe_id(stem: str) -> str:
+    """A file-name-safe id fragment from a file stem."""
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._")
+    return s or "image"
+
+
+def list_images(folder: Path, role: str) -> list[Path]:
+    if not folder.exists():
+        raise FileNotFoundError(f"{role} folder {folder} does not exist")
+    if not folder.is_dir():
+        raise ValueError(f"{role} folder {folder} is not a folder")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise ValueError(f"{role} folder {folder} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+    return files
+
+
+def read_gps(path: Path) -> pd.DataFrame:
+    """The GPS CSV with canonical column names (image, lat, lon[, alt, compass_deg])."""
+    if not path.exists():
+        raise FileNotFoundError(f"GPS file {path} does not exist")
+    try:
+        df = pd.read_csv(path)
+    except Exception as err:  # pandas raises several types for malformed CSV
+        raise ValueError(f"GPS file {path}: not a readable CSV ({err})") from err
+    lower = {c.lower().strip(): c for c in df.columns}
+    out = pd.DataFrame()
+    for canon, names in _ALIASES.items():
+        col = next((lower[n] for n in names if n in lower), None)
+        if col is not None:
+            out[canon] = df[col]
+    for need in ("image", "lat", "lon"):
+        if need not in out:
+            raise ValueError(f"GPS file {path}: no {need!r} column (accepted names: {', '.join(_ALIASES[need])})")
+    out["image"] = out["image"].astype(str).map(lambda s: Path(s).name)
+    for col in ("lat", "lon", "alt", "compass_deg"):
+        if col in out:
+            out[col] = pd.to_numeric(out[col], errors="coerce")
+    bad = out[out["lat"].isna() | out["lon"].isna() | ~out["lat"].between(-90, 90) | ~out["lon"].between(-180, 180)]
+    if len(bad):
+        rows = ", ".join(f"line {i + 2} ({r.image})" for i, r in bad.head(5).iterrows())
+        raise ValueError(f"GPS file {path}: invalid lat/lon at {rows}")
+    return out
+
+
+def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, overwrite: bool = False) -> pd.DataFrame:
+    opts = from_dict(LocalOptions, dict(source.options), f"scene {scene.name}: sources[local].options")
+    roles = ("contemporary", "historic") if source.role == "both" else (source.role,)
+    gps = read_gps(Path(opts.gps)) if opts.gps else None
+    rows = []
+    seen: dict[str, Path] = {}
+    for role in roles:
+        folder = getattr(opts, role)
+        if folder is None:
+            raise ValueError(f"scene {scene.name}: the local source needs a {role} folder (--{role} DIR)")
+        out_dir = layout.images_dir(role)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for src in list_images(Path(folder), role):
+            image_id = f"local-{safe_id(src.stem)}"
+            if image_id in seen:
+                raise ValueError(f"two images map to the same id {image_id!r}: {seen[image_id]} and {src}; rename one")
+            seen[image_id] = src
+            dst = out_dir / f"{image_id}{src.suffix.lower()}"
+            if overwrite or not dst.exists() or dst.stat().st_size != src.stat().st_size:
+                with atomic_path(dst) as tmp:
+                    shutil.copyfile(src, tmp)
+            rows.append(
+                {
+                    "image_id": image_id,
+                    "role": role,
+                    "source": "local",
+                    "source_id": src.name,
+                    "path": layout.rel(dst),
+                    "url": src.resolve().as_uri(),
+                    "title": src.stem,
+                    "sha256": sha256_file(dst),
+                }
+            )
+    frame = pd.DataFrame(rows)
+    if gps is not None:
+        contemporary = frame[frame["role"] == "contemporary"]
+        known = set(contemporary["source_id"])
+        unmatched = sorted(set(gps["image"]) - known)
+        if unmatched:
+            log.warning(
+                f"GPS file {opts.gps}: {len(unmatched)} row(s) match no contemporary image and are ignored: "
+                + ", ".join(unmatched[:5])
+                + (" ..." if len(unmatched) > 5 else "")
+            )
+        if not set(gps["image"]) & known:
+            raise ValueError(f"GPS file {opts.gps}: no row matches any contemporary image file name")
+        gps = gps.drop_duplicates("image").set_index("image")
+        for col in ("lat", "lon", "alt", "compass_deg"):
+            if col in gps:
+                frame[col] = [
+                    gps[col].get(sid) if role == "contemporary" else None
+                    for sid, role in zip(frame["source_id"], frame["role"], strict=True)
+                ]
+        missing = contemporary["source_id"][~contemporary["source_id"].isin(gps.index)]
+        if len(missing):
+            log.warning(f"GPS file {opts.gps}: no position for {len(missing)} contemporary image(s)")
+    return frame
