@@ -1,0 +1,379 @@
+"""Leaderboards from evaluator summaries only (never from predictions or ground truth).
+
+Output folder layout (stable; docs/EVALUATION.md):
+
+    <out>/README.md              Markdown tables (MTE/MAE per scene, recall per scene, coverage)
+    <out>/table2_mte_mae.tex     LaTeX, paper Table 2 style: MTE/MAE per scene, best per column in bold
+    <out>/table4_recall.tex      LaTeX, paper Table 4 style: recall with \\heatcell colours (macro included)
+    <out>/results.csv            one row per (method, scene incl. "pooled"), every metric
+    <out>/index.html             standalone page with the same tables and the plots
+    <out>/plots/cumulative_<scene>.png|.svg   cumulative error curves, one per method
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from histscene.evaluation.evaluate import SUMMARY_FORMAT
+from histscene.layout import atomic_path
+
+HEATCELL_MACRO = r"""% \heatcell{value}: green cell shading by recall level (needs \usepackage[table]{xcolor})
+\providecommand{\heatcell}[1]{%
+  \ifdim #1pt > 75pt \cellcolor{green!50}#1%
+  \else\ifdim #1pt > 50pt \cellcolor{green!30}#1%
+  \else\ifdim #1pt > 25pt \cellcolor{green!15}#1%
+  \else\ifdim #1pt > 0pt \cellcolor{green!5}#1%
+  \else #1\fi\fi\fi\fi}
+"""
+# the same levels for HTML/Markdown-free renderings: (lower bound in %, CSS colour), first match wins
+HEAT_LEVELS = ((75.0, "#80d080"), (50.0, "#b3e3b3"), (25.0, "#d9f1d9"), (0.0, "#f2faf2"))
+
+
+def load_summaries(paths: list[str | os.PathLike]) -> list[dict]:
+    """Read summaries; each gets ``_dir`` (its folder, to resolve the per-query file). ValueError on bad ones."""
+    out, seen = [], {}
+    for p in paths:
+        p = Path(p)
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: no such summary")
+        try:
+            s = json.loads(p.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{p}: not valid JSON ({err})") from err
+        if not isinstance(s, dict) or s.get("format") != SUMMARY_FORMAT:
+            raise ValueError(f"{p}: not a {SUMMARY_FORMAT} summary")
+        if s["method"] in seen:
+            raise ValueError(f"{p}: method {s['method']!r} already given by {seen[s['method']]}")
+        seen[s["method"]] = p
+        s["_dir"] = p.parent
+        out.append(s)
+    if not out:
+        raise ValueError("no summaries given")
+    splits = {s["split"] for s in out}
+    if len(splits) > 1:
+        raise ValueError(f"summaries mix splits {sorted(splits)}; build one leaderboard per split")
+    return out
+
+
+def _scenes(summaries: list[dict]) -> list[str]:
+    return sorted({n for s in summaries for n in s["scenes"]})
+
+
+def results_frame(summaries: list[dict]) -> pd.DataFrame:
+    """One row per (method, scene) including "pooled"; recall columns in %, errors in the scene's units."""
+    rows = []
+    for s in summaries:
+        th = s["thresholds"]
+        for name, m in list(s["scenes"].items()) + [("pooled", s["pooled"])]:
+            row = {
+                "method": s["method"],
+                "scene": name,
+                "queries": m["queries"],
+                "localised": m["localised"],
+                "coverage_pct": _pc(m["coverage"]),
+                "translation_units": m.get("translation_units"),
+                "mte": m["mte"],
+                "mte_ci_low": m["ci95"]["mte"][0],
+                "mte_ci_high": m["ci95"]["mte"][1],
+                "median_te": m["median_te"],
+                "mae_deg": m["mae_deg"],
+                "mae_ci_low": m["ci95"]["mae_deg"][0],
+                "mae_ci_high": m["ci95"]["mae_deg"][1],
+                "median_ae_deg": m["median_ae_deg"],
+            }
+            for t, v in zip(th["rotation_deg"], m["recall_rotation"], strict=True):
+                row[f"recall_R{t:g}deg_pct"] = _pc(v)
+            for t, v in zip(th["translation"], m["recall_translation"], strict=True):
+                row[f"recall_t{t:g}_pct"] = _pc(v)
+            for (a, b), v in zip(th["joint_translation_rotation"], m["recall_joint"], strict=True):
+                row[f"recall_t{a:g}_R{b:g}deg_pct"] = _pc(v)
+            row["evaluator_version"] = s["evaluator_version"]
+            row["convention_warning"] = bool(s.get("convention_warnings"))
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _pc(v):
+    return None if v is None else 100.0 * v
+
+
+def _fmt(v, digits):
+    return "–" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _best(values: list) -> set[int]:
+    ok = [v for v in values if v is not None]
+    if not ok:
+        return set()
+    lo = min(ok)
+    return {i for i, v in enumerate(values) if v is not None and v <= lo + 1e-12}
+
+
+def _unit(summaries, scene) -> str:
+    for s in summaries:
+        if scene in s["scenes"]:
+            return s["scenes"][scene]["translation_units"]
+    return "m"
+
+
+def markdown(summaries: list[dict]) -> str:
+    """Markdown tables for leaderboards/README.md."""
+    scenes = _scenes(summaries)
+    th = summaries[0]["thresholds"]
+    out = [
+        f"# Leaderboard (split `{summaries[0]['split']}`)",
+        "",
+        "Generated by `histscene leaderboard` from evaluator summaries. MTE/MAE are means over localised "
+        "queries only; coverage = localised / queries in the split; recalls count failed and missing queries "
+        "as misses. Best per column in bold.",
+        "",
+    ]
+    head = (
+        "| method | "
+        + " | ".join(f"{sc} MTE ({_unit(summaries, sc)}) | {sc} MAE (°) | {sc} coverage (%)" for sc in scenes)
+        + " |"
+    )
+    out += ["## MTE / MAE per scene", "", head, "|---|" + "---:|" * (3 * len(scenes))]
+    cells = {}
+    for sc in scenes:
+        for key in ("mte", "mae_deg"):
+            vals = [s["scenes"].get(sc, {}).get(key) for s in summaries]
+            cells[(sc, key)] = (vals, _best(vals))
+    for i, s in enumerate(summaries):
+        parts = []
+        for sc in scenes:
+            for key, d in (("mte", 3), ("mae_deg", 1)):
+                vals, best = cells[(sc, key)]
+                txt = _fmt(vals[i], d)
+                parts.append(f"**{txt}**" if i in best else txt)
+            cov = s["scenes"].get(sc, {}).get("coverage")
+            parts.append(_fmt(_pc(cov), 1))
+        warn = " ⚠ convention" if s.get("convention_warnings") else ""
+        out.append(f"| {s['method']}{warn} | " + " | ".join(parts) + " |")
+    rcols = (
+        [f"{t:g}°" for t in th["rotation_deg"]]
+        + [f"{t:g}" for t in th["translation"]]
+        + [f"{a:g}/{b:g}°" for a, b in th["joint_translation_rotation"]]
+    )
+    out += [
+        "",
+        "## Cumulative recall (%)",
+        "",
+        "Angular thresholds in degrees; translation thresholds in the scene's units (m unless marked); "
+        "joint = translation AND rotation.",
+        "",
+        "| scene | method | " + " | ".join(rcols) + " |",
+        "|---|---|" + "---:|" * len(rcols),
+    ]
+    for sc in scenes + ["pooled"]:
+        for s in summaries:
+            m = s["pooled"] if sc == "pooled" else s["scenes"].get(sc)
+            if m is None:
+                continue
+            vals = m["recall_rotation"] + m["recall_translation"] + m["recall_joint"]
+            label = sc if sc == "pooled" or _unit(summaries, sc) == "m" else f"{sc} (model units)"
+            out.append(f"| {label} | {s['method']} | " + " | ".join(_fmt(_pc(v), 1) for v in vals) + " |")
+    out += [
+        "",
+        "Versions: "
+        + ", ".join(
+            f"{s['method']}: evaluator {s['evaluator_version']}, dataset "
+            + ", ".join(f"{k} {v}" for k, v in s["dataset_versions"].items())
+            for s in summaries
+        ),
+        "",
+    ]
+    return "\n".join(out)
+
+
+def _tex(s: str) -> str:
+    return (
+        s.replace("\\", r"\textbackslash{}")
+        .replace("&", r"\&")
+        .replace("_", r"\_")
+        .replace("%", r"\%")
+        .replace("#", r"\#")
+    )
+
+
+def latex_table2(summaries: list[dict]) -> str:
+    """Paper Table 2 style: MTE and MAE per scene, best per column bold."""
+    scenes = _scenes(summaries)
+    cols = "X" + "cc" * len(scenes)
+    lines = [
+        "% generated by histscene leaderboard; needs \\usepackage{tabularx}",
+        f"\\begin{{tabularx}}{{\\textwidth}}{{{cols}}}",
+        "\\hline",
+        " & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{_tex(sc)}}}" for sc in scenes) + " \\\\",
+        f"\\cline{{2-{1 + 2 * len(scenes)}}}",
+        "Method & "
+        + " & ".join(f"MTE ({'m' if _unit(summaries, sc) == 'm' else 'units'}) & MAE" for sc in scenes)
+        + " \\\\",
+        "\\hline",
+    ]
+    best = {}
+    for sc in scenes:
+        for key in ("mte", "mae_deg"):
+            best[(sc, key)] = _best([s["scenes"].get(sc, {}).get(key) for s in summaries])
+    for i, s in enumerate(summaries):
+        cells = []
+        for sc in scenes:
+            m = s["scenes"].get(sc, {})
+            for key, d, suffix in (("mte", 3, ""), ("mae_deg", 1, "°")):
+                v = m.get(key)
+                txt = "--" if v is None else f"{v:.{d}f}{suffix}"
+                cells.append(f"\\textbf{{{txt}}}" if i in best[(sc, key)] else txt)
+        lines.append(f"{_tex(s['method'])} & " + " & ".join(cells) + " \\\\")
+    lines += ["\\hline", "\\end{tabularx}", ""]
+    return "\n".join(lines)
+
+
+def latex_table4(summaries: list[dict]) -> str:
+    """Paper Table 4 style: cumulative recall (%) per scene and method, \\heatcell shading."""
+    scenes = _scenes(summaries)
+    th = summaries[0]["thresholds"]
+    nr, nt = len(th["rotation_deg"]), len(th["translation"])
+    lines = [
+        HEATCELL_MACRO,
+        "% needs \\usepackage[table]{xcolor} and \\usepackage{multirow}",
+        f"\\begin{{tabular}}{{ll {'c' * nr} c {'c' * nt}}}",
+        "\\hline",
+        f"& & \\multicolumn{{{nr}}}{{c}}{{Angular (\\%)}} & & \\multicolumn{{{nt}}}{{c}}{{Translation (\\%)}} \\\\",
+        f"\\cline{{3-{2 + nr}}} \\cline{{{4 + nr}-{3 + nr + nt}}}",
+        "Scene & Method & "
+        + " & ".join(f"{t:g}°" for t in th["rotation_deg"])
+        + " & & "
+        + " & ".join(f"{t:.1f}" for t in th["translation"])
+        + " \\\\",
+        "\\hline",
+    ]
+    for sc in scenes:
+        rows = [s for s in summaries if sc in s["scenes"]]
+        label = _tex(sc) if _unit(summaries, sc) == "m" else f"{_tex(sc)} (model units)"
+        for k, s in enumerate(rows):
+            m = s["scenes"][sc]
+            first = f"\\multirow{{{len(rows)}}}{{*}}{{{label}}}" if k == 0 else ""
+            rr = " & ".join(_heat(v) for v in m["recall_rotation"])
+            tt = " & ".join(_heat(v) for v in m["recall_translation"])
+            lines.append(f"{first} & {_tex(s['method'])} & {rr} && {tt} \\\\")
+        lines.append("\\hline")
+    lines += ["\\end{tabular}", ""]
+    return "\n".join(lines)
+
+
+def _heat(v) -> str:
+    return "--" if v is None else f"\\heatcell{{{100 * v:.1f}}}"
+
+
+def _heat_css(pct) -> str:
+    if pct is None:
+        return ""
+    for lo, colour in HEAT_LEVELS:
+        if pct > lo:
+            return f' style="background:{colour}"'
+    return ""
+
+
+def html_page(summaries: list[dict], plots: list[str]) -> str:
+    """A standalone HTML page (no external assets except the plot files next to it)."""
+    df = results_frame(summaries)
+    recall_cols = [c for c in df.columns if c.startswith("recall_")]
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in df.columns if c != "evaluator_version")
+    body = []
+    for _, r in df.iterrows():
+        tds = []
+        for c in df.columns:
+            if c == "evaluator_version":
+                continue
+            v = r[c]
+            style = _heat_css(v) if c in recall_cols and v is not None and not pd.isna(v) else ""
+            txt = (
+                "–"
+                if v is None or (isinstance(v, float) and np.isnan(v))
+                else (f"{v:.3f}" if isinstance(v, float) else str(v))
+            )
+            tds.append(f"<td{style}>{html.escape(txt)}</td>")
+        body.append("<tr>" + "".join(tds) + "</tr>")
+    imgs = "".join(f'<figure><img src="{html.escape(p)}" alt="{html.escape(p)}"></figure>' for p in plots)
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'><title>histscene leaderboard</title><style>"
+        "body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;font-size:12px}"
+        "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:900px}</style></head><body>"
+        f"<h1>histscene leaderboard — split {html.escape(summaries[0]['split'])}</h1>"
+        "<p>MTE/median TE in the scene's translation units (m for metric scenes); MAE in degrees, over "
+        "localised queries only. Recalls (%) count failed and missing queries as misses.</p>"
+        f"<table><tr>{head}</tr>{''.join(body)}</table>{imgs}</body></html>\n"
+    )
+
+
+def cumulative_plots(summaries: list[dict], out_dir: Path) -> list[str]:
+    """PNG + SVG per scene: cumulative share of queries vs translation and rotation error, one curve per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    frames = {}
+    for s in summaries:
+        p = Path(s["_dir"]) / s.get("per_query", "per_query.csv")
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: per-query errors of {s['method']!r} (named by its summary) not found")
+        frames[s["method"]] = pd.read_csv(p)
+    plt.rcParams["svg.hashsalt"] = "histscene"  # deterministic SVG ids
+    for sc in _scenes(summaries):
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        unit = _unit(summaries, sc)
+        for method, df in frames.items():
+            d = df[df["scene"] == sc]
+            if d.empty:
+                continue
+            n = len(d)
+            for ax, col in zip(axes, ("translation_error", "rotation_error_deg"), strict=True):
+                e = np.sort(d[col].dropna().to_numpy())
+                ax.step(np.concatenate([[0], e]), np.arange(len(e) + 1) / n * 100, where="post", label=method)
+        axes[0].set_xlabel(f"translation error ({'m' if unit == 'm' else 'model units, scene not metric'})")
+        axes[1].set_xlabel("rotation error (°)")
+        for ax in axes:
+            ax.set_ylabel("queries within error (%)")
+            ax.set_ylim(0, 100)
+            ax.grid(alpha=0.3)
+        axes[1].set_xlim(0, 180)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"{sc}: cumulative error (failed and missing queries never reach the curve)")
+        fig.tight_layout()
+        for ext in ("png", "svg"):
+            target = out_dir / "plots" / f"cumulative_{sc}.{ext}"
+            with atomic_path(target) as tmp:
+                fig.savefig(tmp, format=ext, dpi=120, metadata={"Date": None} if ext == "svg" else None)
+            written.append(f"plots/{target.name}")
+        plt.close(fig)
+    return written
+
+
+def build_leaderboard(
+    summary_paths: list[str | os.PathLike], out_dir: str | os.PathLike, *, plots: bool = True
+) -> dict:
+    """Write every leaderboard file (layout in the module docstring) and return {"files": [...]}."""
+    summaries = load_summaries(summary_paths)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plot_files = cumulative_plots(summaries, out) if plots else []
+    texts = {
+        "README.md": markdown(summaries),
+        "table2_mte_mae.tex": latex_table2(summaries),
+        "table4_recall.tex": latex_table4(summaries),
+        "index.html": html_page(summaries, [p for p in plot_files if p.endswith(".svg")]),
+    }
+    for name, text in texts.items():
+        with atomic_path(out / name) as tmp:
+            tmp.write_text(text)
+    with atomic_path(out / "results.csv") as tmp:
+        results_frame(summaries).to_csv(tmp, index=False, float_format="%.6g")
+    return {"files": sorted([*texts, "results.csv", *plot_files])}

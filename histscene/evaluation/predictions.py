@@ -1,0 +1,390 @@
+"""The predictions format ``histscene-predictions/1``: validation, loading and writing.
+
+A predictions file is one JSON object (the shipped JSON Schema ``predictions.schema.json`` is the
+definition; docs/EVALUATION.md has an example)::
+
+    {"format": "histscene-predictions/1", "method": "my-method", "metadata": {...},
+     "predictions": {"demo/demo-h003": {"qvec_wxyz": [w, x, y, z], "tvec": [x, y, z]},
+                     "demo/demo-h004": {"rotation_matrix": [[...], [...], [...]], "tvec": [...]},
+                     "demo/demo-h005": {"failed": true, "reason": "too few inliers"}}}
+
+Poses are ``cam_from_world`` (OpenCV axes) in the scene's ENU frame, metres. The validator trusts nothing:
+every problem is reported as a :class:`PredictionsError` naming the entry and field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from histscene.evaluation.thresholds import MAX_PREDICTIONS_BYTES, QUAT_NORM_TOL, ROTATION_ORTHO_TOL
+from histscene.geometry import Pose, quat_wxyz_to_matrix
+from histscene.layout import atomic_path
+
+FORMAT = "histscene-predictions/1"
+CONVENTION = "cam_from_world, OpenCV axes (x right, y down, z forward), quaternion (w, x, y, z), scene ENU, m"
+EXTRAS = ("focal_px", "confidence", "runtime_s")  # optional per-query numbers a method may report
+MAX_LISTED_PROBLEMS = 25  # the error message lists this many problems, then a count
+# jsonschema costs ~0.5 ms per entry: beyond this many entries (no scene has 1/10 of it) the schema checks
+# the first ones only; the hand-written checks, which enforce everything the schema says, check all.
+SCHEMA_CHECK_MAX_ENTRIES = 5000
+
+
+class PredictionsError(ValueError):
+    """A predictions file that cannot be scored. ``problems`` lists every problem found (entry: field: what)."""
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = list(problems)
+        shown = "\n".join(f"  - {p}" for p in self.problems[:MAX_LISTED_PROBLEMS])
+        more = len(self.problems) - MAX_LISTED_PROBLEMS
+        tail = f"\n  … and {more} more" if more > 0 else ""
+        n = len(self.problems)
+        super().__init__(f"{source}: {n} problem{'s' if n != 1 else ''}:\n{shown}{tail}")
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """A validated submission. Arrays are aligned with ``ids``; rows of failed queries are NaN."""
+
+    method: str
+    metadata: dict
+    ids: list[str]  # "<scene>/<image id>", file order
+    failed: np.ndarray  # (N,) bool: explicit failure
+    reasons: list[str | None]  # failure reason per row (None for a pose)
+    rotations: np.ndarray  # (N, 3, 3) cam_from_world
+    translations: np.ndarray  # (N, 3) cam_from_world
+    raw_qvec: np.ndarray  # (N, 4) quaternion as submitted (NaN if a matrix or a failure was given)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (N,) float, NaN where absent
+
+    @property
+    def scenes(self) -> list[str]:
+        return sorted({i.split("/", 1)[0] for i in self.ids})
+
+
+@cache
+def schema() -> dict:
+    """The shipped JSON Schema of the predictions format."""
+    return json.loads(resources.files("histscene.evaluation").joinpath("predictions.schema.json").read_text())
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def load_predictions(path: str | os.PathLike, *, max_bytes: int = MAX_PREDICTIONS_BYTES) -> Predictions:
+    """Read and validate a predictions file. Raises FileNotFoundError or PredictionsError."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such predictions file")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise PredictionsError(
+            str(path),
+            [
+                f"file is {size / 2**20:.1f} MiB, above the {max_bytes / 2**20:.0f} MiB limit "
+                "(histscene.evaluation.thresholds.MAX_PREDICTIONS_BYTES); split it per scene"
+            ],
+        )
+    return parse_predictions(path.read_bytes(), source=str(path), max_bytes=max_bytes)
+
+
+def parse_predictions(
+    data: bytes | str, *, source: str = "<predictions>", max_bytes: int = MAX_PREDICTIONS_BYTES
+) -> Predictions:
+    """Validate predictions given as JSON text. Raises only :class:`PredictionsError` on bad input."""
+    if isinstance(data, str):
+        data = data.encode("utf-8", errors="surrogatepass")
+    if len(data) > max_bytes:
+        raise PredictionsError(source, [f"input is {len(data)} bytes, above the {max_bytes}-byte limit"])
+    if not data.strip():
+        raise PredictionsError(source, ["the file is empty (expected a JSON object)"])
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise PredictionsError(source, [f"not UTF-8 text ({err.reason} at byte {err.start})"]) from None
+    duplicates: list[str] = []
+
+    def pairs_hook(pairs):
+        counts = Counter(k for k, _ in pairs)
+        duplicates.extend(f"duplicate key {k!r} (appears {c} times)" for k, c in counts.items() if c > 1)
+        return dict(pairs)
+
+    try:
+        doc = json.loads(text, object_pairs_hook=pairs_hook)
+    except json.JSONDecodeError as err:
+        raise PredictionsError(source, [f"not valid JSON: {err.msg} at line {err.lineno} column {err.colno}"]) from None
+    except RecursionError:
+        raise PredictionsError(source, ["not valid input: JSON nested too deeply"]) from None
+    problems = list(duplicates)
+    pred = _validate_document(doc, problems)
+    if problems:
+        raise PredictionsError(source, problems)
+    assert pred is not None
+    return pred
+
+
+def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
+    if not isinstance(doc, dict):
+        problems.append(f"top level: expected a JSON object, got {_kind(doc)}")
+        return None
+    fmt = doc.get("format")
+    if "format" not in doc:
+        problems.append(f'top level: field "format" is missing (expected "{FORMAT}")')
+    elif fmt != FORMAT:
+        problems.append(f'top level: field "format" is {fmt!r}; this evaluator reads "{FORMAT}" only')
+    for key in doc:
+        if key not in ("format", "method", "metadata", "convention", "predictions"):
+            problems.append(f"top level: unknown field {key!r}")
+    method = doc.get("method")
+    if not isinstance(method, str) or not method.strip():
+        problems.append(f'top level: field "method" must be a non-empty string, got {_kind(method)}')
+    metadata = doc.get("metadata", {})
+    if not isinstance(metadata, dict):
+        problems.append(f'top level: field "metadata" must be an object, got {_kind(metadata)}')
+    if "convention" in doc and not isinstance(doc["convention"], str):
+        problems.append(f'top level: field "convention" must be a string, got {_kind(doc["convention"])}')
+    entries = doc.get("predictions")
+    if not isinstance(entries, dict):
+        problems.append(
+            f'top level: field "predictions" must be an object keyed by "<scene>/<image id>", got {_kind(entries)}'
+        )
+        return None
+    n = len(entries)
+    ids: list[str] = []
+    failed = np.zeros(n, bool)
+    reasons: list[str | None] = []
+    rot = np.full((n, 3, 3), np.nan)
+    tvec = np.full((n, 3), np.nan)
+    qraw = np.full((n, 4), np.nan)
+    extras = {k: np.full(n, np.nan) for k in EXTRAS}
+    quats: list[tuple[int, np.ndarray]] = []
+    for i, (qid, entry) in enumerate(entries.items()):
+        ids.append(qid)
+        reasons.append(None)
+        where = f"predictions[{qid!r}]"
+        if not _valid_query_id(qid):
+            problems.append(f'{where}: key must be "<scene>/<image id>" with [A-Za-z0-9._-] on each side')
+        if not isinstance(entry, dict):
+            problems.append(f'{where}: expected an object (a pose or {{"failed": true}}), got {_kind(entry)}')
+            continue
+        for key in entry:
+            if key not in ("qvec_wxyz", "rotation_matrix", "tvec", "failed", "reason", *EXTRAS):
+                problems.append(f"{where}: unknown field {key!r}")
+        for key in EXTRAS:
+            if key in entry:
+                v = _number(entry[key], f"{where}.{key}", problems)
+                if v is None:
+                    continue
+                if key == "focal_px" and v <= 0:
+                    problems.append(f"{where}.focal_px: must be > 0 pixels, got {v}")
+                elif key == "runtime_s" and v < 0:
+                    problems.append(f"{where}.runtime_s: must be >= 0 seconds, got {v}")
+                else:
+                    extras[key][i] = v
+        has_q, has_m, has_t = "qvec_wxyz" in entry, "rotation_matrix" in entry, "tvec" in entry
+        if "failed" in entry:
+            if entry["failed"] is not True:
+                problems.append(f"{where}.failed: must be true (omit it for a pose), got {entry['failed']!r}")
+            if has_q or has_m or has_t:
+                problems.append(f"{where}: a failure must not carry a pose (remove qvec_wxyz/rotation_matrix/tvec)")
+            reason = entry.get("reason")
+            if reason is not None and not isinstance(reason, str):
+                problems.append(f"{where}.reason: must be a string, got {_kind(reason)}")
+            failed[i] = True
+            reasons[i] = reason if isinstance(reason, str) else None
+            continue
+        if "reason" in entry:
+            problems.append(f'{where}.reason: only allowed with "failed": true')
+        if has_q and has_m:
+            problems.append(f"{where}: give either qvec_wxyz or rotation_matrix, not both")
+            continue
+        if not (has_q or has_m):
+            problems.append(f'{where}: no rotation: give qvec_wxyz, rotation_matrix, or "failed": true')
+        if not has_t:
+            problems.append(f"{where}.tvec: missing (cam_from_world translation, 3 numbers)")
+        else:
+            t = _vector(entry["tvec"], 3, f"{where}.tvec", problems)
+            if t is not None:
+                tvec[i] = t
+        if has_q:
+            q = _vector(entry["qvec_wxyz"], 4, f"{where}.qvec_wxyz", problems)
+            if q is not None:
+                with np.errstate(over="ignore"):
+                    norm = float(np.linalg.norm(q))
+                if norm == 0.0:
+                    problems.append(f"{where}.qvec_wxyz: zero quaternion (norm 0)")
+                elif abs(norm - 1.0) > QUAT_NORM_TOL:
+                    problems.append(
+                        f"{where}.qvec_wxyz: norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL}); "
+                        "submit a unit quaternion (w, x, y, z)"
+                    )
+                else:
+                    qraw[i] = q
+                    quats.append((i, q))
+        elif has_m:
+            r = _matrix(entry["rotation_matrix"], f"{where}.rotation_matrix", problems)
+            if r is not None:
+                rot[i] = r
+    if quats:
+        idx = np.array([i for i, _ in quats])
+        rot[idx] = quat_wxyz_to_matrix(np.stack([q for _, q in quats]))
+    if problems:
+        return None
+    _schema_check(doc, problems)  # the shipped schema is the definition: nothing it rejects gets through
+    if problems:
+        return None
+    return Predictions(
+        method=method.strip(),
+        metadata=metadata,
+        ids=ids,
+        failed=failed,
+        reasons=reasons,
+        rotations=rot,
+        translations=tvec,
+        raw_qvec=qraw,
+        extras=extras,
+    )
+
+
+@cache
+def _validator():
+    import jsonschema
+
+    return jsonschema.Draft202012Validator(schema())
+
+
+def _schema_check(doc: dict, problems: list[str]) -> None:
+    entries = doc["predictions"]
+    if len(entries) > SCHEMA_CHECK_MAX_ENTRIES:  # the hand-written checks above already cover every entry
+        keep = dict(list(entries.items())[:SCHEMA_CHECK_MAX_ENTRIES])
+        doc = {**doc, "predictions": keep}
+    errors = sorted(_validator().iter_errors(doc), key=lambda e: [str(p) for p in e.absolute_path])
+    for err in errors[:MAX_LISTED_PROBLEMS]:
+        loc = "".join(f"[{p!r}]" for p in err.absolute_path) or "top level"
+        problems.append(f"{loc}: does not match the schema: {err.message}")
+
+
+def _valid_query_id(qid: str) -> bool:
+    parts = qid.split("/")
+    return len(parts) == 2 and all(p and all(c.isascii() and (c.isalnum() or c in "._-") for c in p) for p in parts)
+
+
+def _kind(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return f"boolean {str(v).lower()}"
+    if isinstance(v, str):
+        return f"string {v[:40]!r}"
+    return {dict: "an object", list: f"a list of {len(v) if isinstance(v, list) else 0}"}.get(type(v), type(v).__name__)
+
+
+def _number(v: Any, where: str, problems: list[str]) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        problems.append(f"{where}: must be a number, got {_kind(v)}")
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        problems.append(f"{where}: number too large")
+        return None
+    if math.isnan(f):
+        problems.append(f"{where}: NaN is not a number the evaluator accepts")
+        return None
+    if math.isinf(f):
+        problems.append(f"{where}: infinite value")
+        return None
+    return f
+
+
+def _vector(v: Any, n: int, where: str, problems: list[str]) -> np.ndarray | None:
+    if not isinstance(v, list):
+        problems.append(f"{where}: must be a list of {n} numbers, got {_kind(v)}")
+        return None
+    if len(v) != n:
+        problems.append(f"{where}: must have {n} numbers, got {len(v)}")
+        return None
+    before = len(problems)
+    vals = [_number(x, f"{where}[{k}]", problems) for k, x in enumerate(v)]
+    if len(problems) > before:
+        return None
+    return np.array(vals, float)
+
+
+def _matrix(v: Any, where: str, problems: list[str]) -> np.ndarray | None:
+    if not isinstance(v, list) or len(v) != 3:
+        problems.append(f"{where}: must be 3 rows of 3 numbers, got {_kind(v)}")
+        return None
+    rows = [_vector(row, 3, f"{where}[{k}]", problems) for k, row in enumerate(v)]
+    if any(r is None for r in rows):
+        return None
+    r = np.stack(rows)
+    with np.errstate(over="ignore", invalid="ignore"):
+        dev = float(np.abs(r.T @ r - np.eye(3)).max())
+    if not dev <= ROTATION_ORTHO_TOL:  # also catches overflow to inf/NaN
+        problems.append(f"{where}: not orthonormal (max |R^T R - I| = {dev:.3g} > {ROTATION_ORTHO_TOL})")
+        return None
+    det = float(np.linalg.det(r))
+    if det < 0:
+        problems.append(f"{where}: determinant {det:.3f} (a reflection); a rotation has determinant +1")
+        return None
+    return r
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def write_predictions(
+    path: str | os.PathLike,
+    method: str,
+    poses: dict[str, Pose | None],
+    *,
+    metadata: dict | None = None,
+    reasons: dict[str, str] | None = None,
+    extras: dict[str, dict[str, float]] | None = None,
+) -> Path:
+    """Write a ``histscene-predictions/1`` file atomically and return its path.
+
+    poses: ``"<scene>/<image id>"`` -> cam_from_world :class:`~histscene.geometry.Pose` (scene ENU, metres),
+    or None for an explicit failure. reasons: optional failure reason per query id. extras: optional per
+    query id ``{"focal_px": .., "confidence": .., "runtime_s": ..}``. The written file is validated on the
+    way out, so a method cannot write something the evaluator would refuse.
+    """
+    entries: dict[str, dict] = {}
+    for qid, pose in poses.items():
+        if pose is None:
+            e: dict = {"failed": True}
+            if reasons and qid in reasons:
+                e["reason"] = str(reasons[qid])
+        else:
+            e = {
+                "qvec_wxyz": [float(v) for v in pose.qvec_wxyz],
+                "tvec": [float(v) for v in np.asarray(pose.translation, float)],
+            }
+        for k, v in ((extras or {}).get(qid) or {}).items():
+            if k not in EXTRAS:
+                raise ValueError(f"{qid}: unknown extra {k!r}; allowed: {', '.join(EXTRAS)}")
+            e[k] = float(v)
+        entries[qid] = e
+    doc = {
+        "format": FORMAT,
+        "method": method,
+        "metadata": dict(metadata or {}),
+        "convention": CONVENTION,
+        "predictions": entries,
+    }
+    text = json.dumps(doc, indent=1, allow_nan=True) + "\n"
+    parse_predictions(text, source=f"write_predictions({path})")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return path
