@@ -1,0 +1,39 @@
+"""CLI verbs ``histscene baseline list`` and ``histscene baseline run NAME SCENE``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("baseline", help="run a reference submission on a scene (writes predictions.json)")
+    verbs = p.add_subparsers(dest="baseline_command", metavar="VERB")
+    ls = verbs.add_parser("list", help="list the reference baselines")
+    ls.set_defaults(func=_list)
+    run = verbs.add_parser("run", help="run one baseline on a built scene")
+    run.add_argument("name", help="baseline name (see `histscene baseline list`)")
+    run.add_argument("scene", help="scene name (a folder under --root)")
+    run.add_argument("--root", help="parent folder of scene folders")
+    run.add_argument("--split", default="test")
+    run.add_argument("-o", "--out", type=Path, help="predictions file (default: <scene>/predictions/<name>.json)")
+    run.set_defaults(func=_run)
+    p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
+
+
+def _list(args) -> int:
+    from baselines.registry import BASELINES, get_baseline
+
+    for name in BASELINES:
+        doc = get_baseline(name).__module__ and __import__(BASELINES[name].split(":")[0], fromlist=["x"]).__doc__
+        print(f"{name:<12} {doc.strip().splitlines()[0] if doc else ''}")
+    return 0
+
+
+def _run(args) -> int:
+    from baselines.registry import run_baseline
+    from histscene.layout import SceneLayout
+
+    out = run_baseline(args.name, SceneLayout.of(args.scene, args.root), split=args.split, out=args.out)
+    root = f" --root {args.root}" if args.root else ""
+    print(f"predictions written to {out}\nscore them with: histscene eval {out}{root}")
+    return 0

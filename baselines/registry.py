@@ -1,0 +1,69 @@
+"""Reference submissions: a plain dict from a baseline name to the function that runs it.
+
+Every baseline has the same interface::
+
+    predict(*, layout: SceneLayout, split: str = "test", **options) -> BaselineOutput
+
+reading only the scene folder (manifests, SfM model, splits, ground-truth query ids — never the reference
+poses) and returning a cam_from_world pose (scene ENU, metres) or an explicit failure per query.
+``run_baseline`` writes them as a predictions.json that ``histscene eval`` scores.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from histscene.geometry import Pose
+from histscene.layout import SceneLayout
+
+log = logging.getLogger("baselines")
+
+BASELINES: dict[str, str] = {
+    "retrieval": "baselines.retrieval:predict",  # pose of the most similar contemporary image (global descriptor)
+    "sift_pnp": "baselines.sift_pnp:predict",  # SIFT matches to the sparse model + PnP-RANSAC
+}
+
+
+@dataclass(kw_only=True)
+class BaselineOutput:
+    poses: dict[str, Pose | None]  # "<scene>/<image id>" -> cam_from_world, or None (explicit failure)
+    metadata: dict = field(default_factory=dict)  # what ran (descriptor used, fallbacks, caveats)
+    reasons: dict[str, str] = field(default_factory=dict)  # failure reason per query
+    extras: dict[str, dict[str, float]] = field(default_factory=dict)  # focal_px, confidence, runtime_s
+
+
+def query_ids(layout: SceneLayout, split: str = "test") -> list[str]:
+    """The split's query ids, from the ground-truth file's keys (a baseline never reads the poses)."""
+    path = layout.ground_truth(split)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: build the scene first (histscene build {layout.name})")
+    return sorted(json.loads(path.read_text())["queries"])
+
+
+def get_baseline(name: str):
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
+    module, func = BASELINES[name].split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def run_baseline(name: str, layout: SceneLayout, *, split: str = "test", out: Path | None = None, **options) -> Path:
+    """Run baseline ``name`` on a scene folder and write its predictions.json; returns the file's path."""
+    from histscene.evaluation import write_predictions
+
+    predict = get_baseline(name)
+    t0 = time.perf_counter()
+    result: BaselineOutput = predict(layout=layout, split=split, **options)
+    seconds = time.perf_counter() - t0
+    out = Path(out) if out else layout.dir / "predictions" / f"{name}.json"
+    metadata = {"baseline": name, "scene": layout.name, "split": split, "wall_time_s": round(seconds, 2)}
+    metadata.update(result.metadata)
+    write_predictions(out, name, result.poses, metadata=metadata, reasons=result.reasons, extras=result.extras)
+    n_ok = sum(p is not None for p in result.poses.values())
+    log.info(f"baseline {name}: {n_ok}/{len(result.poses)} queries localised in {seconds:.1f} s -> {out}")
+    return out
