@@ -88,6 +88,9 @@ class RegisterConfig:
 class FilterConfig:
     alpha: float = 1.5  # paper Sec. 3.2: keep if nearest-historic distance <= alpha * max historic pairwise
     embedder: str = "clip"  # a key of histscene.features.EMBEDDERS; falls back offline with a warning
+    # per embedder name, keyword arguments of its class, e.g. {clip = {model_name = "ViT-B-32",
+    # pretrained = "openai", checkpoint = "/path/to/weights.bin"}}; empty: the classes' own defaults
+    options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass(kw_only=True)
@@ -205,7 +208,9 @@ def validate(cfg: SceneConfig, where: str) -> None:
     if not re.fullmatch(r"[a-z0-9][a-z0-9-]*", cfg.name):
         raise ConfigError(f"{where}: scene.name {cfg.name!r} must be lower-case letters, digits and '-'")
     if not (-90 <= cfg.origin.lat <= 90 and -180 <= cfg.origin.lon <= 180):
-        raise ConfigError(f"{where}: scene.origin ({cfg.origin.lat}, {cfg.origin.lon}) is not a valid lat/lon")
+        raise ConfigError(
+            f"{where}: scene.origin ({cfg.origin.lat}, {cfg.origin.lon}) is not a valid lat/lon"
+        )
     if cfg.area.bbox is not None:
         if len(cfg.area.bbox) != 4:
             raise ConfigError(f"{where}: scene.area.bbox must be [min_lon, min_lat, max_lon, max_lat]")

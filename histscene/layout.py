@@ -71,6 +71,23 @@ class SceneLayout:
         """Images that were rejected at ingest, with reasons (JSON)."""
         return self.dir / "manifests" / "rejected.json"
 
+    def raw_manifest(self, source: str) -> Path:
+        """Parquet: one remote source's own manifest rows (same columns), before the ingest stage merges them."""
+        return self.dir / "manifests" / "raw" / f"{source}.parquet"
+
+    def raw_rejected(self, source: str) -> Path:
+        """JSON: the candidates of one remote source that its filters or the downloader rejected, with reasons."""
+        return self.dir / "manifests" / "raw" / f"{source}.rejected.json"
+
+    def download_ledger(self, source: str) -> Path:
+        """JSON lines: one per finished download (sha256, bytes, pixel size), so a rerun resumes."""
+        return self.dir / "manifests" / "raw" / f"{source}.downloads.jsonl"
+
+    @property
+    def dataset_card(self) -> Path:
+        """Markdown: counts, licences and the attribution of every image."""
+        return self.dir / "DATASET_CARD.md"
+
     # --- demo ground truth (the builder's stages never read it; only the audit does)
     @property
     def truth_dir(self) -> Path:
@@ -175,6 +192,16 @@ class SceneLayout:
     def targets_report(self) -> Path:
         return self.targets_dir / "report.json"
 
+    @property
+    def targets_distance_plot(self) -> Path:
+        """PNG: distribution of nearest-historic embedding distances with the selection threshold."""
+        return self.targets_dir / "distances.png"
+
+    @property
+    def targets_contact_sheet(self) -> Path:
+        """PNG: thumbnails of the kept and the dropped contemporary images."""
+        return self.targets_dir / "contact_sheet.png"
+
     # --- neural scene
     @property
     def neural_dir(self) -> Path:
@@ -183,6 +210,16 @@ class SceneLayout:
     @property
     def neural_checkpoint(self) -> Path:
         return self.neural_dir / "tensorf.pt"
+
+    @property
+    def neural_partial_checkpoint(self) -> Path:
+        """The last resume checkpoint of a neural training run still in progress (removed when it ends)."""
+        return self.neural_dir / "tensorf.partial.pt"
+
+    @property
+    def neural_report(self) -> Path:
+        """JSON: the neural scene's preset, training curve (held-out PSNR vs minutes) and held-out metrics."""
+        return self.neural_dir / "report.json"
 
     @property
     def ray_cache(self) -> Path:
@@ -225,7 +262,9 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     """Yield a temporary path next to ``path``; rename it over ``path`` only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix or ".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=suffix or path.suffix or ".tmp", dir=path.parent
+    )
     os.close(fd)
     tmp = Path(tmp)
     try:
