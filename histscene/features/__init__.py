@@ -1,1 +1,35 @@
-"""features."""
+"""Image features: global embedders (target selection) and patch-token encoders (the localiser).
+
+``EMBEDDERS`` is the registry (a plain dict: name -> entry). ``load_embedder(name)`` builds one, falling back
+to its classical substitute with a warning when learned weights are unavailable offline; ``encode_cached``
+encodes images through the on-disk cache; ``embed_scene`` fills the cache for a scene's images.
+"""
+
+from histscene.features.base import (
+    CheckpointMismatch,
+    Embedder,
+    UnreadableImage,
+    WeightsUnavailable,
+    load_image,
+    resize_short_center_crop,
+)
+from histscene.features.cache import FeatureCache, encode_cached
+from histscene.features.registry import EMBEDDERS, EmbedderEntry, LoadedEmbedder, load_embedder
+from histscene.features.scene import embed_scene, scene_images
+
+__all__ = [
+    "EMBEDDERS",
+    "CheckpointMismatch",
+    "Embedder",
+    "EmbedderEntry",
+    "FeatureCache",
+    "LoadedEmbedder",
+    "UnreadableImage",
+    "WeightsUnavailable",
+    "embed_scene",
+    "encode_cached",
+    "load_embedder",
+    "load_image",
+    "resize_short_center_crop",
+    "scene_images",
+]

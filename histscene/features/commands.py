@@ -1,0 +1,82 @@
+"""CLI verbs ``filter-targets`` and ``embed``."""
+
+from __future__ import annotations
+
+import json
+
+
+def _scene_and_layout(args):
+    from histscene.config import get_scene_config
+    from histscene.layout import SceneLayout
+
+    scene = get_scene_config(args.scene)
+    return scene, SceneLayout.of(scene.name, args.root)
+
+
+def _filter_targets(args) -> int:
+    from histscene.build.filter_targets import filter_targets
+
+    scene, layout = _scene_and_layout(args)
+    report = filter_targets(
+        scene=scene, layout=layout, embedder=args.embedder, alpha=args.alpha, overwrite=args.overwrite
+    )
+    c = report["counts"]
+    fb = " (FALLBACK: learned weights unavailable)" if report["fallback"] else ""
+    print(f"embedder: {report['embedder_used']}{fb}")
+    print(
+        f"threshold: {report['threshold']:.4f} = alpha {report['alpha']:g} x max historic pairwise "
+        f"{report['max_historic_distance']:.4f} (cosine distance, unitless)"
+    )
+    print(f"kept {c['kept']} of {c['contemporary_readable']} readable contemporary images "
+          f"({c['contemporary_unreadable']} unreadable; {c['historic_unreadable']} historic unreadable)")  # fmt: skip
+    for emb, check in report.get("truth_check", {}).get("by_embedder", {}).items():
+        if check.get("available", True):
+            print(f"demo truth, {emb}: precision {check['precision']}, recall {check['recall']}, "
+                  f"ROC AUC {check['roc_auc_nearest_distance']}")  # fmt: skip
+    print(f"wrote {layout.targets}, {layout.targets_report}")
+    return 0
+
+
+def _embed(args) -> int:
+    from histscene.features import embed_scene
+
+    scene, layout = _scene_and_layout(args)
+    roles = ("contemporary", "historic") if args.role == "both" else (args.role,)
+    summary = embed_scene(scene=scene, layout=layout, embedder=args.embedder, roles=roles, overwrite=args.overwrite)
+    if not args.verbose_reasons:
+        for role in roles:
+            summary["roles"][role].pop("unreadable_reasons", None)
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+def register(subparsers) -> None:
+    from histscene.features.registry import EMBEDDERS
+
+    p = subparsers.add_parser(
+        "filter-targets",
+        help="select the contemporary adaptation targets by embedding similarity to the historic images",
+        description="Keep a contemporary image when its nearest historic image is within alpha x the largest "
+        "pairwise cosine distance among the historic images (paper Sec. 3.2). Writes the scene's "
+        "targets/selection.parquet, report.json and two PNGs.",
+    )
+    p.add_argument("scene", help="built-in scene name or a scene config (.toml)")
+    p.add_argument("--root", help="parent folder of scene folders (default: $HISTSCENE_ROOT or ./histscene-data)")
+    globals_ = [k for k, e in EMBEDDERS.items() if e.kind == "global"]
+    p.add_argument("--embedder", choices=globals_, help="override scene.build.filter.embedder")
+    p.add_argument("--alpha", type=float, help="override scene.build.filter.alpha (default 1.5, paper Sec. 3.2)")
+    p.add_argument("--overwrite", action="store_true", help="re-encode images even when cached")
+    p.set_defaults(func=_filter_targets)
+
+    e = subparsers.add_parser(
+        "embed",
+        help="encode a scene's images into the feature cache",
+        description="Encode images with a registered embedder into the scene's features/ cache (each image once).",
+    )
+    e.add_argument("scene", help="built-in scene name or a scene config (.toml)")
+    e.add_argument("--root", help="parent folder of scene folders (default: $HISTSCENE_ROOT or ./histscene-data)")
+    e.add_argument("--embedder", choices=list(EMBEDDERS), default="dinov2", help="registry key (default: dinov2)")
+    e.add_argument("--role", choices=["contemporary", "historic", "both"], default="both")
+    e.add_argument("--overwrite", action="store_true", help="re-encode images even when cached")
+    e.add_argument("--verbose-reasons", action="store_true", help="list why each unreadable image was skipped")
+    e.set_defaults(func=_embed)
