@@ -48,11 +48,10 @@ class SourceConfig:
 class ReconstructConfig:
     max_image_size: int = 1024  # px, long side for SIFT extraction (COLMAP's default is 3200; 1024 is ample)
     max_num_features: int = 4096  # SIFT features per image
-    pairing: str = "auto"  # auto | exhaustive | spatial | sequential | retrieval
-    exhaustive_max_images: int = 120  # 'auto' goes exhaustive up to this many images (measured: benchmark/)
-    spatial_neighbours: int = 25  # GPS neighbours per image for spatial pairing
+    pairing: str = "auto"  # auto | exhaustive | spatial | sequential
+    exhaustive_max_images: int = 40  # 'auto' goes exhaustive up to this many images (n²/2 pairs; see benchmark/)
+    spatial_neighbours: int = 20  # GPS neighbours per image for spatial pairing
     spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart
-    retrieval_neighbours: int = 15  # extra pairs per image from global-descriptor retrieval
     num_threads: int = -1  # -1: all cores
     seed: int = 0  # COLMAP random seed, for deterministic mapping
     camera_model: str = "SIMPLE_RADIAL"  # per-image camera model for contemporary images
@@ -60,7 +59,7 @@ class ReconstructConfig:
 
 @dataclass(kw_only=True)
 class AlignConfig:
-    ransac_threshold_m: float = 4.0  # GPS noise of phones/street-level rigs is a few metres
+    ransac_threshold_m: float = 8.0  # ~3 sigma of street-level GPS noise (a few metres per axis)
     max_median_residual_m: float = 5.0  # quality gate: median GPS residual after alignment
     min_inliers: int = 5  # quality gate: GPS positions consistent with the Sim3
     use_altitude: bool = False  # GPS altitude is too noisy for most sources; fit on a 2-D-weighted gravity
@@ -73,12 +72,15 @@ class RegisterConfig:
     clahe_clip: float = 3.0  # CLAHE clip limit (OpenCV units)
     max_image_size: int = 1600  # px: historic photos get more resolution than contemporary ones
     max_num_features: int = 8192  # historic photos get more features
-    top_k: int = 20  # contemporary images to match each historic image against (global retrieval)
     ratio_test: float = 0.85  # Lowe ratio; relaxed, then strict geometric verification
     max_error_px: float = 8.0  # PnP-RANSAC inlier threshold, px (at full resolution)
     min_inliers: int = 30  # acceptance rule: absolute minimum of PnP inliers
     min_inlier_ratio: float = 0.2  # acceptance rule: inliers / 2D-3D correspondences
     max_rmse_px: float = 3.0  # acceptance rule: reprojection RMSE of the inliers
+    refine_principal_point: bool = True  # archival prints are cropped: refine f, cx, cy with the pose (refine.py)
+    pp_prior_frac: float = 0.05  # one-sigma prior of the principal point around the centre, × image size
+    max_centre_std_m: float = 1.0  # acceptance rule: camera-centre standard deviation from the refinement (metric)
+    max_rotation_std_deg: float = 1.0  # acceptance rule: rotation standard deviation from the refinement
     max_height_m: float = 120.0  # acceptance rule: camera height above the scene's ground (ENU z)
     min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
@@ -208,17 +210,14 @@ def validate(cfg: SceneConfig, where: str) -> None:
     if not re.fullmatch(r"[a-z0-9][a-z0-9-]*", cfg.name):
         raise ConfigError(f"{where}: scene.name {cfg.name!r} must be lower-case letters, digits and '-'")
     if not (-90 <= cfg.origin.lat <= 90 and -180 <= cfg.origin.lon <= 180):
-        raise ConfigError(
-            f"{where}: scene.origin ({cfg.origin.lat}, {cfg.origin.lon}) is not a valid lat/lon"
-        )
+        raise ConfigError(f"{where}: scene.origin ({cfg.origin.lat}, {cfg.origin.lon}) is not a valid lat/lon")
     if cfg.area.bbox is not None:
         if len(cfg.area.bbox) != 4:
             raise ConfigError(f"{where}: scene.area.bbox must be [min_lon, min_lat, max_lon, max_lat]")
         x0, y0, x1, y1 = cfg.area.bbox
         if not (x0 < x1 and y0 < y1):
             raise ConfigError(
-                f"{where}: scene.area.bbox {cfg.area.bbox} is impossible: need min_lon < max_lon and "
-                "min_lat < max_lat"
+                f"{where}: scene.area.bbox {cfg.area.bbox} is impossible: need min_lon < max_lon and min_lat < max_lat"
             )
         if not (x0 <= cfg.origin.lon <= x1 and y0 <= cfg.origin.lat <= y1):
             raise ConfigError(f"{where}: scene.origin lies outside scene.area.bbox {cfg.area.bbox}")

@@ -31,6 +31,7 @@ from histscene.build.align import read_alignment
 from histscene.build.images import read_grey
 from histscene.build.ingest import read_manifest
 from histscene.build.reconstruct import load_model
+from histscene.build.refine import refine_pose_intrinsics
 from histscene.config import RegisterConfig, SceneConfig
 from histscene.geometry import Pose
 from histscene.layout import SceneLayout, read_json, write_json, write_parquet
@@ -53,9 +54,7 @@ def preprocess(grey: np.ndarray, cfg: RegisterConfig) -> np.ndarray:
     raise ValueError(f"build.register.preprocess {cfg.preprocess!r} must be none or clahe")
 
 
-def extract_sift(
-    grey: np.ndarray, *, max_image_size: int, max_num_features: int
-) -> tuple[np.ndarray, np.ndarray]:
+def extract_sift(grey: np.ndarray, *, max_image_size: int, max_num_features: int) -> tuple[np.ndarray, np.ndarray]:
     """SIFT keypoints (N, 2) in full-resolution pixel coordinates and uint8 RootSIFT descriptors (N, 128)."""
     h, w = grey.shape
     scale = 1.0
@@ -144,6 +143,15 @@ class PointIndex:
 # --------------------------------------------------------------------------- one image
 
 
+def _reprojection(pose: Pose, f: float, cx: float, cy: float, pts3d: np.ndarray, pts2d: np.ndarray) -> np.ndarray:
+    """Pinhole reprojection error (px) of each correspondence; points behind the camera get +inf."""
+    cam = pose.transform(pts3d)
+    z = cam[:, 2]
+    uv = f * cam[:, :2] / np.where(z > 1e-9, z, 1.0)[:, None] + [cx, cy]
+    err = np.linalg.norm(uv - pts2d, axis=1)
+    return np.where(z > 1e-9, err, np.inf)
+
+
 def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: float) -> list[str]:
     """The reasons a PnP result is refused (empty: accepted)."""
     reasons = []
@@ -157,21 +165,21 @@ def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: flo
     if not 0.3 <= rel_f <= 10:
         reasons.append(f"focal length {result['focal_px']:.0f} px is {rel_f:.2f}× the image size")
     pose = Pose.from_qt(result["qvec_wxyz"], result["tvec"])
+    if result.get("rotation_std_deg", 0) > cfg.max_rotation_std_deg:
+        reasons.append(f"rotation uncertain (σ {result['rotation_std_deg']:.2f}° > {cfg.max_rotation_std_deg}°)")
+    if metric and result.get("centre_std_m", 0) > cfg.max_centre_std_m:
+        reasons.append(f"camera centre uncertain (σ {result['centre_std_m']:.2f} m > {cfg.max_centre_std_m} m)")
     if metric:
         height = pose.centre[2] - ground_z
         if not cfg.min_height_m <= height <= cfg.max_height_m:
-            reasons.append(
-                f"camera {height:.1f} m above the ground (allowed {cfg.min_height_m}…{cfg.max_height_m})"
-            )
+            reasons.append(f"camera {height:.1f} m above the ground (allowed {cfg.min_height_m}…{cfg.max_height_m})")
         elevation = np.degrees(np.arcsin(np.clip(pose.optical_axis[2], -1, 1)))
         if elevation > 60:
             reasons.append(f"looks {elevation:.0f}° above the horizon")
     return reasons
 
 
-def register_image(
-    grey: np.ndarray, index: PointIndex, cfg: RegisterConfig, *, metric: bool, ground_z: float
-) -> dict:
+def register_image(grey: np.ndarray, index: PointIndex, cfg: RegisterConfig, *, metric: bool, ground_z: float) -> dict:
     """Register one historic image; returns the per-image record (status, pose, intrinsics, counts)."""
     h, w = grey.shape
     max_size = 1024 if cfg.naive else cfg.max_image_size
@@ -205,23 +213,31 @@ def register_image(
         rec["failure_reason"] = f"PnP-RANSAC found no pose from {len(q)} correspondences"
         return rec
     mask = np.asarray(out["inlier_mask"], bool)
-    pose = Pose(
-        np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation)
-    )
-    cam_pts = pose.transform(pts3d[mask])
-    proj = np.array([camera.img_from_cam(p) for p in cam_pts]) if len(cam_pts) else np.zeros((0, 2))
-    err = np.linalg.norm(proj - pts2d[mask], axis=1) if len(proj) else np.zeros(0)
+    pose = Pose(np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation))
+    focal, cx, cy = float(camera.focal_length), w / 2.0, h / 2.0
+    centre_std = rot_std = float("nan")
+    if cfg.refine_principal_point and not cfg.naive and mask.sum() >= 12:
+        ref = refine_pose_intrinsics(pts2d[mask], pts3d[mask], pose, focal, w, h, pp_prior_frac=cfg.pp_prior_frac)
+        depth = np.median(pose.transform(pts3d[mask])[:, 2])
+        before = np.median(_reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask]))
+        # keep the refinement only when it converged to a nearby, better-fitting solution
+        if np.linalg.norm(ref.pose.centre - pose.centre) < 0.2 * depth and np.median(ref.residuals_px) <= before:
+            pose, focal, cx, cy = ref.pose, ref.focal_px, ref.cx, ref.cy
+        centre_std, rot_std = ref.centre_std_m, ref.rotation_std_deg
+    err = _reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask])
     rec.update(
         {
             "qvec_wxyz": pose.qvec_wxyz.tolist(),
             "tvec": pose.translation.tolist(),
             "camera_model": "SIMPLE_PINHOLE",
-            "params": [float(v) for v in camera.params],
-            "focal_px": float(camera.focal_length),
+            "params": [focal, cx, cy],
+            "focal_px": focal,
             "intrinsics_origin": "pnp",
             "num_inliers": int(mask.sum()),
             "inlier_ratio": float(mask.mean()),
             "reproj_rmse_px": float(np.sqrt((err**2).mean())) if len(err) else float("nan"),
+            "centre_std_m": centre_std,
+            "rotation_std_deg": rot_std,
         }
     )
     reasons = acceptance(rec, cfg, metric=metric, ground_z=ground_z)
@@ -239,7 +255,8 @@ def register_image(
 TABLE_COLUMNS = [
     "image_id", "status", "failure_reason", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "frame", "camera_model",
     "width", "height", "params", "focal_px", "intrinsics_origin", "num_features", "num_matches",
-    "num_correspondences", "num_inliers", "inlier_ratio", "reproj_rmse_px", "provenance", "seconds",
+    "num_correspondences", "num_inliers", "inlier_ratio", "reproj_rmse_px", "centre_std_m", "rotation_std_deg",
+    "provenance", "seconds",
 ]  # fmt: skip
 
 
@@ -267,6 +284,8 @@ def to_row(image_id: str, rec: dict, frame: str) -> dict:
         "num_inliers": rec.get("num_inliers", 0),
         "inlier_ratio": rec.get("inlier_ratio", np.nan),
         "reproj_rmse_px": rec.get("reproj_rmse_px", np.nan),
+        "centre_std_m": rec.get("centre_std_m", np.nan),
+        "rotation_std_deg": rec.get("rotation_std_deg", np.nan),
         "provenance": json.dumps(rec.get("provenance", {})),
         "seconds": rec.get("seconds", np.nan),
     }  # fmt: skip
@@ -288,9 +307,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     manifest = read_manifest(layout, "historic")
     work = layout.registration_work
     work.mkdir(parents=True, exist_ok=True)
-    settings = json.dumps(
-        {"register": scene.digest("build", "register"), "model": alignment["enu_from_model"]}
-    )
+    settings = json.dumps({"register": scene.digest("build", "register"), "model": alignment["enu_from_model"]})
     index = None
     ground_z = ground_height(model)
     records = {}
@@ -345,14 +362,10 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "frame": frame,
         "pose_convention": POSE_CONVENTION,
         "naive": cfg.naive,
-        "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median())
-        if n_reg
-        else 0.0,
+        "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,
     }
     write_json(layout.registration_report, summary)
-    log.info(
-        f"register: {n_reg}/{len(table)} historic images registered ({refused} refused by the acceptance rule)"
-    )
+    log.info(f"register: {n_reg}/{len(table)} historic images registered ({refused} refused by the acceptance rule)")
     return summary
 
 
