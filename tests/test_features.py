@@ -8,7 +8,7 @@ import logging
 import numpy as np
 import pytest
 
-from histscene.build.filter_targets import cosine_distances, precision_recall, roc_auc, select_targets
+from histscene.build.filter_targets import cosine_distances, select_targets
 from histscene.features import (
     EMBEDDERS,
     CheckpointMismatch,
@@ -16,7 +16,8 @@ from histscene.features import (
     load_embedder,
     resize_short_center_crop,
 )
-from histscene.features.classical import ClassicalGlobalEmbedder, ClassicalPatchEncoder
+from histscene.features.classical import ClassicalGlobalEmbedder, ClassicalPatchEncoder, GradientPyramidEmbedder
+from histscene.features.truth import precision_recall, roc_auc
 
 # --------------------------------------------------------------------------- synthetic images
 
@@ -121,6 +122,60 @@ def test_classical_global_separates_landmark_from_distractors():
     assert auc > 0.9, auc
 
 
+def test_classical_global_is_robust_to_the_historic_look():
+    """Sepia toning, low contrast, gamma and mild grain move an image far less than a change of subject."""
+    rng = np.random.default_rng(2)
+    emb = ClassicalGlobalEmbedder()
+    land = [landmark_image(rng, h=240, w=320) for _ in range(6)]
+    dist = [distractor_image(rng, h=240, w=320) for _ in range(6)]
+    aged = []
+    for im in land:
+        grey = im.astype(np.float64).mean(axis=2, keepdims=True) / 255.0
+        sepia = (0.25 + 0.5 * grey**1.3) * np.array([255.0, 225.0, 180.0])  # faded, toned, gamma-shifted
+        aged.append(np.clip(sepia + rng.normal(0, 3, sepia.shape), 0, 255).astype(np.uint8))
+    e_land, e_aged, e_dist = emb.encode(land), emb.encode(aged), emb.encode(dist)
+    same = np.diag(cosine_distances(e_land, e_aged))
+    other = cosine_distances(e_land, e_dist)
+    assert same.max() < np.median(other), (same, np.median(other))
+
+
+@pytest.fixture(scope="module")
+def tiny_demo(tmp_path_factory):
+    """The real demo generator's tiny preset (24 contemporary incl. 4 distractor views, 8 historic)."""
+    import dataclasses
+
+    import pandas as pd
+
+    from histscene.config import get_scene_config
+    from histscene.features import load_image
+    from histscene.layout import SceneLayout
+    from histscene.sources import demo
+
+    scene = get_scene_config("demo")
+    layout = SceneLayout(tmp_path_factory.mktemp("tinydemo") / "demo")
+    source = dataclasses.replace(scene.sources[0], options={"preset": "tiny", "seed": 0})
+    rows = demo.ingest(scene=scene, source=source, layout=layout)
+    truth = pd.read_parquet(layout.truth_cameras).set_index("image_id")["sees_landmark"]
+    c, h = rows[rows["role"] == "contemporary"], rows[rows["role"] == "historic"]
+    return {
+        "contemporary": [load_image(layout.abs(p)) for p in c["path"]],
+        "historic": [load_image(layout.abs(p)) for p in h["path"]],
+        "sees_landmark": truth.loc[c["image_id"]].to_numpy(bool),
+    }
+
+
+def test_classical_global_finds_landmark_views_on_the_demo(tiny_demo):
+    """Nearest-historic similarity ranks the demo's landmark views above its distractor views."""
+    labels = tiny_demo["sees_landmark"]
+    assert labels.sum() >= 10 and (~labels).sum() >= 3
+    aucs = {}
+    for emb in (ClassicalGlobalEmbedder(), GradientPyramidEmbedder()):
+        sel = select_targets(emb.encode(tiny_demo["contemporary"]), emb.encode(tiny_demo["historic"]), alpha=1.5)
+        aucs[emb.name] = roc_auc(-sel.nearest_distance, labels)
+    assert aucs["classical-global"] >= 0.8, aucs  # measured 0.95 (seed 0); chance is 0.5
+    assert aucs["classical-global"] > aucs["classical-gradient"] + 0.15, aucs
+
+
 def test_classical_patch_grid_geometry_and_locality():
     rng = np.random.default_rng(0)
     enc = ClassicalPatchEncoder()
@@ -162,7 +217,7 @@ class CountingEmbedder(ClassicalGlobalEmbedder):
     """The real classical embedder, counting how many images it encodes."""
 
     def __init__(self):
-        super().__init__(size=64)
+        super().__init__(long_side=64)
         self.calls = 0
 
     def encode(self, images):
@@ -194,8 +249,8 @@ def test_cache_encodes_each_image_once_and_skips_unreadable(tmp_path, caplog):
     encode_cached(emb, items, cache_root=tmp_path / "cache", progress=False, overwrite=True)
     assert emb.calls == 7
     other = CountingEmbedder()
-    other.bins = 6  # a different preprocessing/parameters -> a different cache folder
-    other.dim = sum(n * n * 7 for n in other.levels) * len(other.sigmas)
+    other.radii = (1,)  # different parameters -> a different cache folder
+    other.dim = other.points + 2 + other._layout.dim
     encode_cached(other, items, cache_root=tmp_path / "cache", progress=False)
     assert other.calls == 3 and len([p for p in (tmp_path / "cache").iterdir() if p.is_dir()]) == 2
     assert not list((tmp_path / "cache").rglob(".*"))  # no temporary files left

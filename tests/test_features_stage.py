@@ -9,6 +9,7 @@ from test_features import distractor_image, landmark_image, write_png
 
 from histscene.build import filter_targets as stage
 from histscene.config import FilterConfig, Origin, SceneConfig
+from histscene.features.truth import selection_quality
 from histscene.layout import SceneLayout, read_json, write_parquet
 
 
@@ -53,13 +54,16 @@ def test_filter_stage_writes_selection_report_and_figures(tmp_path):
     assert (sel["kept"] == (sel["nearest_distance"] <= report["threshold"])).all()
     assert summary["counts"]["kept"] == int(sel["kept"].sum()) and summary["embedder_used"] == "classical-global"
     assert not report["fallback"] and (sel["embedder_used"] == "classical-global").all()
-    check = report["truth_check"]["by_embedder"]["classical-global"]
-    assert check["images"] == 16 and check["roc_auc_nearest_distance"] > 0.9
-    assert check["recall"] == 1.0 and check["precision"] >= 0.5
+    assert "truth_check" not in report  # the stage never reads demo truth
+    check = selection_quality(layout)
+    assert check["images"] == 16 and check["sees_landmark"] == 8 and check["kept"] == summary["counts"]["kept"]
+    assert check["roc_auc_nearest_distance"] > 0.9 and check["embedder_used"] == "classical-global"
+    assert check["tp"] + check["fn"] == 8 and check["tp"] + check["fp"] == check["kept"]
+    assert check["fallback"] is False
     for png in (layout.targets_distance_plot, layout.targets_contact_sheet):
         assert png.read_bytes()[:4] == b"\x89PNG"
     # a rerun uses the cache and gives the same selection
-    again = stage.filter_targets(scene=scene, layout=layout, alpha=0.5, compare_embedders=False)
+    again = stage.filter_targets(scene=scene, layout=layout, alpha=0.5)
     sel2 = pd.read_parquet(layout.targets)
     np.testing.assert_allclose(sel2["nearest_distance"], sel["nearest_distance"])
     assert again["alpha"] == 0.5 and sel2["kept"].sum() <= sel["kept"].sum()
@@ -74,7 +78,34 @@ def test_fallback_is_recorded_in_every_output(tmp_path, monkeypatch):
     assert report["fallback"] is True and report["embedder_used"] == "classical-global"
     assert report["embedder_requested"] == "clip"
     assert pd.read_parquet(layout.targets)["fallback"].all()
-    assert report["truth_check"]["by_embedder"]["clip"]["available"] is False
+    assert selection_quality(layout)["fallback"] is True
+
+
+def test_stage_does_not_read_demo_truth(tmp_path):
+    scene, layout = make_scene(tmp_path, n_hist=3, n_land=3, n_dist=3)
+    stage.run(scene=scene, layout=layout)
+    first = pd.read_parquet(layout.targets)
+    layout.truth_cameras.unlink()
+    stage.filter_targets(scene=scene, layout=layout)
+    pd.testing.assert_frame_equal(pd.read_parquet(layout.targets), first)
+    assert selection_quality(layout) is None  # no demo truth -> no measurement
+
+
+def test_selection_quality_by_hand(tmp_path):
+    layout = SceneLayout(tmp_path / "s")
+    write_parquet(layout.truth_cameras, pd.DataFrame({"image_id": ["a", "b", "c", "d", "h"],
+                  "sees_landmark": [True, True, False, False, True]}))  # fmt: skip
+    with pytest.raises(FileNotFoundError, match="run the filter stage first"):
+        selection_quality(layout)
+    sel = pd.DataFrame({"image_id": ["a", "b", "c", "d", "e"], "status": ["ok", "ok", "ok", "ok", "unreadable"],
+                        "nearest_distance": [0.1, 0.4, 0.3, 0.5, float("nan")], "kept": [True, False, True, False,
+                        False], "embedder_used": "classical-global", "fallback": False})  # fmt: skip
+    write_parquet(layout.targets, sel)
+    q = selection_quality(layout)
+    assert (q["images"], q["sees_landmark"], q["kept"], q["tp"], q["fp"], q["fn"]) == (4, 2, 2, 1, 1, 1)
+    assert q["precision"] == pytest.approx(0.5) and q["recall"] == pytest.approx(0.5)
+    # -distance: positives -0.1, -0.4; negatives -0.3, -0.5: pairs won 3 of 4
+    assert q["roc_auc_nearest_distance"] == pytest.approx(0.75)
 
 
 def test_too_few_historic_images_is_a_clear_error(tmp_path):

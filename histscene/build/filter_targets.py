@@ -10,8 +10,8 @@ the manifest: the train/test split is decided after this stage (the split stage 
 
 Outputs (all written atomically): ``layout.targets`` (Parquet, one row per contemporary image),
 ``layout.targets_report`` (JSON), ``layout.targets_distance_plot`` and ``layout.targets_contact_sheet`` (PNG).
-On the demo, the report also checks the selection against the demo truth (``sees_landmark``): that check is
-a measurement only and never changes the selection.
+This stage never reads demo truth; how well the kept set matches it is measured by the audit through
+``histscene.features.truth.selection_quality(layout)``.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from histscene.config import SceneConfig
-from histscene.features import EMBEDDERS, LoadedEmbedder, WeightsUnavailable, encode_cached, load_embedder
+from histscene.features import LoadedEmbedder, encode_cached, load_embedder
 from histscene.features.scene import embedder_options, scene_images
 from histscene.layout import SceneLayout, write_json, write_parquet
 
@@ -88,34 +88,6 @@ def select_targets(contemporary: np.ndarray, historic: np.ndarray, *, alpha: flo
     )
 
 
-def precision_recall(kept: np.ndarray, truth: np.ndarray) -> dict:
-    """Precision / recall / F1 of a kept mask (M,) bool against truth (M,) bool (None when undefined)."""
-    kept, truth = np.asarray(kept, bool), np.asarray(truth, bool)
-    tp = int(np.sum(kept & truth))
-    fp, fn = int(np.sum(kept & ~truth)), int(np.sum(~kept & truth))
-    precision = tp / (tp + fp) if tp + fp else None
-    recall = tp / (tp + fn) if tp + fn else None
-    f1 = 2 * precision * recall / (precision + recall) if precision and recall else None
-    return {"tp": tp, "fp": fp, "fn": fn, "tn": int(np.sum(~kept & ~truth)), "precision": precision,
-            "recall": recall, "f1": f1}  # fmt: skip
-
-
-def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
-    """Area under the ROC curve of ``scores`` (higher = more positive) for bool ``labels``; ties count half.
-
-    The probability that a random positive scores above a random negative (Mann-Whitney U / (n+ n-)).
-    None when one class is empty.
-    """
-    from scipy.stats import rankdata
-
-    scores, labels = np.asarray(scores, np.float64), np.asarray(labels, bool)
-    npos, nneg = int(labels.sum()), int((~labels).sum())
-    if npos == 0 or nneg == 0:
-        return None
-    ranks = rankdata(scores)
-    return float((ranks[labels].sum() - npos * (npos + 1) / 2) / (npos * nneg))
-
-
 # --------------------------------------------------------------------------- the stage
 
 
@@ -140,30 +112,6 @@ def _select(embedded, alpha: float):
     return h_ids, c_ids, select_targets(cont, hist, alpha=alpha)
 
 
-def _truth(layout: SceneLayout):
-    import pandas as pd
-
-    if not layout.truth_cameras.exists():
-        return None
-    frame = pd.read_parquet(layout.truth_cameras)
-    if "sees_landmark" not in frame.columns:
-        return None
-    return dict(zip(frame["image_id"].astype(str), frame["sees_landmark"].astype(bool), strict=True))
-
-
-def _truth_check(c_ids: list[str], sel: Selection, truth: dict) -> dict:
-    ids = [i for i in c_ids if i in truth]
-    pos = np.array([c_ids.index(i) for i in ids], int)
-    labels = np.array([truth[i] for i in ids], bool)
-    return {
-        "images": len(ids),
-        "sees_landmark": int(labels.sum()),
-        "kept": int(sel.kept[pos].sum()),
-        **precision_recall(sel.kept[pos], labels),
-        "roc_auc_nearest_distance": roc_auc(-sel.nearest_distance[pos], labels),
-    }
-
-
 def filter_targets(
     *,
     scene: SceneConfig,
@@ -171,14 +119,11 @@ def filter_targets(
     embedder: str | None = None,
     alpha: float | None = None,
     overwrite: bool = False,
-    compare_embedders: bool = True,
 ) -> dict:
     """Select the contemporary targets and write ``layout.targets``, its report and two PNGs.
 
     embedder / alpha override ``scene.build.filter``. Embeddings are cached in ``layout.feature_cache_dir``
-    (each image encoded once unless ``overwrite``). On the demo, and when ``compare_embedders``, every other
-    global embedder whose weights are available is also measured against the truth (report only).
-    Returns the report (JSON-able).
+    (each image encoded once unless ``overwrite``). Returns the report (JSON-able).
     """
     import pandas as pd
 
@@ -241,32 +186,9 @@ def filter_targets(
         "contact_sheet": str(layout.rel(layout.targets_contact_sheet)),
     }
 
-    truth = _truth(layout)
-    if truth is not None:
-        checks = {info["embedder_used"]: {**_truth_check(c_ids, sel, truth), "fallback": info["fallback"]}}
-        if compare_embedders:
-            for other, entry in EMBEDDERS.items():
-                if entry.kind != "global" or other in checks:
-                    continue
-                if other == name:  # requested but fell back
-                    checks[other] = {"available": False, "reason": loaded.reason}
-                    continue
-                try:
-                    alt = load_embedder(other, options=embedder_options(scene, other), allow_fallback=False)
-                except WeightsUnavailable as err:
-                    checks[other] = {"available": False, "reason": str(err)}
-                    continue
-                _, alt_c_ids, alt_sel = _select(_embed_roles(alt, layout, overwrite), alpha)
-                checks[other] = {**_truth_check(alt_c_ids, alt_sel, truth), "fallback": False}
-        report["truth_check"] = {
-            "what": "precision / recall of the kept set for the demo truth 'sees_landmark' (measurement only)",
-            "by_embedder": checks,
-        }
-
     hist_d = cosine_distances(np.stack([embedded["historic"][1][i] for i in h_ids]), np.stack(
         [embedded["historic"][1][i] for i in h_ids]))[np.triu_indices(len(h_ids), 1)]  # fmt: skip
-    c_truth = [truth.get(i) for i in c_ids] if truth is not None else None
-    plot_distances(layout.targets_distance_plot, sel, hist_d, c_truth, title=f"{scene.name}: {info['embedder_used']}"
+    plot_distances(layout.targets_distance_plot, sel, hist_d, title=f"{scene.name}: {info['embedder_used']}"
                    + (" (fallback)" if info["fallback"] else ""))  # fmt: skip
     contact_sheet(layout.targets_contact_sheet, layout, frame)
     report["seconds"] = round(time.perf_counter() - t0, 3)
@@ -301,8 +223,8 @@ def _quantiles(x: np.ndarray) -> dict:
 # --------------------------------------------------------------------------- figures
 
 
-def plot_distances(path, sel: Selection, historic_pairwise: np.ndarray, truth: list | None, *, title: str) -> None:
-    """Histogram of nearest-historic distances (by truth when known, else by kept) with the threshold."""
+def plot_distances(path, sel: Selection, historic_pairwise: np.ndarray, *, title: str) -> None:
+    """Histogram of nearest-historic distances of kept and dropped images, with the threshold."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,15 +237,9 @@ def plot_distances(path, sel: Selection, historic_pairwise: np.ndarray, truth: l
     bins = np.linspace(0, hi, 40)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     ax.hist(historic_pairwise, bins=bins, color="0.8", label="historic pairs (all pairs)", density=True)
-    if truth is not None and all(t is not None for t in truth):
-        t = np.array(truth, bool)
-        ax.hist(d[t], bins=bins, alpha=0.6, color="tab:green", label="contemporary, sees landmark (truth)",
-                density=True)  # fmt: skip
-        ax.hist(d[~t], bins=bins, alpha=0.6, color="tab:red", label="contemporary, no landmark (truth)",
-                density=True)  # fmt: skip
-    else:
-        ax.hist(d[sel.kept], bins=bins, alpha=0.6, color="tab:green", label="contemporary, kept", density=True)
-        ax.hist(d[~sel.kept], bins=bins, alpha=0.6, color="tab:red", label="contemporary, dropped", density=True)
+    for mask, colour, label in ((sel.kept, "tab:green", "kept"), (~sel.kept, "tab:red", "dropped")):
+        if mask.any():  # a density histogram of no values is undefined
+            ax.hist(d[mask], bins=bins, alpha=0.6, color=colour, label=f"contemporary, {label}", density=True)
     ax.axvline(sel.threshold, color="k", lw=2, label=f"threshold {sel.threshold:.4f} = {sel.alpha:g} x max")
     ax.axvline(sel.max_historic_distance, color="k", ls="--", lw=1, label="max historic pairwise")
     ax.set_xlabel("nearest-historic cosine distance 1 - cos (unitless)")

@@ -4,9 +4,15 @@ They are used automatically, with a warning, when CLIP or DINOv2 weights are not
 output made with them records ``embedder_used`` and ``fallback: true``. Both work on grey images so that the
 colour difference between historic and contemporary photographs does not dominate.
 
-- ``classical-global``: a spatial pyramid (1x1, 2x2, 4x4 cells) of magnitude-weighted, unsigned gradient
-  orientation histograms at two gradient scales, Hellinger-mapped, plus the share of gradient energy per
-  cell, on the image resized to a square; L2-normalised.
+- ``classical-global``: fine-scale texture statistics that survive the historic look: the grey image (long
+  side 256 px) is contrast-equalised with CLAHE (which undoes low contrast, fading and vignetting), then
+  rotation-invariant uniform local binary pattern histograms (8 neighbours at radii 1 and 2 px) are taken over
+  the whole image, Hellinger-mapped (square root of the bin shares) and L2-normalised. LBP codes depend only on
+  the order of grey values, so sepia toning, brightness and gamma changes do not move them. Appended, with
+  weight 0.25, is a coarse layout term: the gradient-orientation pyramid below at 1x1 and 2x2 cells (texture
+  alone confuses flat, noisy scenes; layout alone does not separate the demo's landmark views).
+- ``classical-gradient``: the earlier spatial pyramid (1x1, 2x2, 4x4 cells) of magnitude-weighted, unsigned
+  gradient orientation histograms; kept for comparison (it does not separate landmark views on the demo).
 - ``classical-patch``: DAISY descriptors at two radii, centred on the 16 x 16 patch grid of the DINOv2 crop
   (short side 256 px, centre crop 224 px, 14 px patches), concatenated, projected to a fixed width with a
   seeded orthonormal matrix and L2-normalised per patch.
@@ -47,10 +53,87 @@ def _orientation_pyramid(grey: np.ndarray, *, sigma: float, bins: int, levels: t
     return np.concatenate(parts)
 
 
+def clahe_grey(image: np.ndarray, *, long_side: int, clip_limit: float, tiles: int) -> np.ndarray:
+    """RGB uint8 (H, W, 3) -> grey uint8 (h, w), long side ``long_side`` px (area resampling), CLAHE-equalised.
+
+    CLAHE (contrast-limited adaptive histogram equalisation) on ``tiles`` x ``tiles`` tiles with contrast
+    limit ``clip_limit`` (OpenCV's units: multiples of the mean bin height) evens out low contrast, fading and
+    vignetting before texture is measured.
+    """
+    import cv2
+
+    grey = to_grey(image)
+    h, w = grey.shape
+    scale = long_side / max(h, w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    grey8 = np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return cv2.createCLAHE(clipLimit=clip_limit, tileGridSize=(tiles, tiles)).apply(grey8)
+
+
 class ClassicalGlobalEmbedder:
-    """Grey gradient-orientation spatial pyramid, (B, D) float32, unit norm."""
+    """CLAHE + multi-radius uniform LBP histogram, plus a weighted coarse gradient pyramid; (B, D) float32, unit norm.
+
+    D = len(radii) * (points + 2) (the ``points + 1`` rotation-invariant uniform codes plus one bin for all
+    non-uniform codes, per radius) + the pyramid's width (100 for the default 1x1 + 2x2 cells, two scales).
+    """
 
     name = "classical-global"
+    kind = "global"
+
+    def __init__(
+        self,
+        *,
+        long_side: int = 256,  # px: LBP-only demo AUC 0.83 at 256 and 192, 0.81 at 320 (docs/FEATURES.md)
+        clip_limit: float = 4.0,  # CLAHE limit: LBP-only AUC 0.85 at 4, 0.83 at 2, 0.72 without CLAHE
+        tiles: int = 8,  # CLAHE tiles per side (OpenCV default); 4 tiles gave AUC 0.79
+        points: int = 8,  # LBP neighbours; 16 neighbours at radii 2/4/8 px gave AUC 0.72
+        radii: tuple[int, ...] = (1, 2),  # px at long_side: fine texture; radius 4 gives 0.65, radius 8 chance
+        layout_weight: float = 0.25,  # of the unit-norm layout term: demo AUC 0.84 at 0.25, 0.78 at 0.5, 0.65 at 1;
+        # without it (0) the demo gives 0.86 but flat synthetic gate-vs-road images fall to 0.25 (tests)
+        layout_levels: tuple[int, ...] = (1, 2),  # pyramid cells per side of the layout term
+    ) -> None:
+        self.long_side, self.clip_limit, self.tiles = long_side, float(clip_limit), tiles
+        self.points, self.radii = points, tuple(radii)
+        self.layout_weight = float(layout_weight)
+        self._layout = GradientPyramidEmbedder(levels=tuple(layout_levels))
+        self.dim = len(self.radii) * (points + 2) + (self._layout.dim if self.layout_weight > 0 else 0)
+
+    def describe(self) -> dict:
+        return {
+            "embedder": self.name,
+            "model": "rotation-invariant uniform LBP histograms (scikit-image), Hellinger-mapped",
+            "weights": "none",
+            "preprocess": f"grey, long side {self.long_side} px (area), CLAHE clip {self.clip_limit:g} on "
+            f"{self.tiles}x{self.tiles} tiles",
+            "params": {"points": self.points, "radii": list(self.radii), "layout_weight": self.layout_weight},
+            "layout_term": self._layout.describe() if self.layout_weight > 0 else None,
+            "version": 2,
+        }
+
+    def encode(self, images: list[np.ndarray]) -> np.ndarray:
+        """RGB uint8 images (H, W, 3) -> (B, D) float32, unit norm."""
+        from skimage.feature import local_binary_pattern
+
+        bins = self.points + 2
+        out = np.zeros((len(images), len(self.radii) * bins), np.float32)
+        for k, im in enumerate(images):
+            grey = clahe_grey(im, long_side=self.long_side, clip_limit=self.clip_limit, tiles=self.tiles)
+            parts = []
+            for r in self.radii:
+                codes = local_binary_pattern(grey, self.points, r, method="uniform").astype(np.int64).ravel()
+                parts.append(np.sqrt(np.bincount(codes, minlength=bins)[:bins] / max(codes.size, 1)))
+            out[k] = np.concatenate(parts)
+        out = l2_normalise(out)
+        if self.layout_weight > 0:
+            out = np.concatenate([out, self.layout_weight * self._layout.encode(images)], axis=1)
+        return l2_normalise(out)
+
+
+class GradientPyramidEmbedder:
+    """Grey gradient-orientation spatial pyramid, (B, D) float32, unit norm (comparison only)."""
+
+    name = "classical-gradient"
     kind = "global"
 
     def __init__(

@@ -31,7 +31,12 @@ EMBEDDERS: dict[str, EmbedderEntry] = {
     "classical-global": EmbedderEntry(
         kind="global",
         factory="histscene.features.classical:ClassicalGlobalEmbedder",
-        summary="grey gradient-orientation spatial pyramid (offline, no weights)",
+        summary="CLAHE + uniform LBP texture histogram of the grey image (offline, no weights)",
+    ),
+    "classical-gradient": EmbedderEntry(
+        kind="global",
+        factory="histscene.features.classical:GradientPyramidEmbedder",
+        summary="grey gradient-orientation spatial pyramid (offline, no weights; comparison only)",
     ),
     "dinov2": EmbedderEntry(
         kind="patch",
