@@ -54,6 +54,7 @@ class DemoPreset:
     street_fraction: float = 0.25  # of the other contemporary views: along the streets rather than the square
     ring_radius_m: tuple[float, float] = (14.0, 36.0)  # square views: distance from the monument centre
     ring_arc_deg: tuple[float, float] = (0.0, 360.0)  # square views: bearings covered (ENU angle from east, CCW)
+    historic_arc_deg: tuple[float, float] = (0.0, 360.0)  # historic square/elevated views: bearings covered
     gps_sigma_h_m: float = 2.5  # issue: horizontal GPS noise of phones, std per axis
     gps_sigma_v_m: float = 5.0  # issue: GPS altitude noise, std
     focal_error: float = 0.03  # EXIF focal length relative error, std (a few %)
@@ -81,10 +82,12 @@ PRESETS: dict[str, DemoPreset] = {
         n_contemporary=24,
         n_historic=8,
         contemporary_size=(320, 240),
-        historic_long_side=(240, 400),
+        historic_long_side=(480, 640),  # large enough that most tiny historic views register (tests need a test split)
+        historic_kinds=(("square", 0.75), ("elevated", 0.25)),
         texture_scale=0.6,
         ring_radius_m=(18.0, 32.0),
         ring_arc_deg=(200.0, 340.0),  # the south front only: 20 views ~7 degrees apart, enough overlap for SfM
+        historic_arc_deg=(210.0, 330.0),  # historic views of the same front, so the tests have a test split
         street_fraction=0.0,
         distractor_fraction=0.17,
     ),
@@ -212,10 +215,14 @@ def plan_shots(scene: DemoScene, preset: DemoPreset, seed: int, roles=("contempo
     for i, kind in enumerate(kinds):
         hfov = rng.uniform(*preset.historic_hfov_deg)
         if kind == "square":
-            c = _ring_position(rng, scene, ep, (12.0, 38.0), rng.uniform(0, 2 * np.pi), (1.4, 1.8))
+            c = _ring_position(
+                rng, scene, ep, (12.0, 38.0), rng.uniform(*np.radians(preset.historic_arc_deg)), (1.4, 1.8)
+            )
             target = _monument_target(rng)
         elif kind == "elevated":
-            c = _ring_position(rng, scene, ep, (26.0, 34.0), rng.uniform(0, 2 * np.pi), (5.0, 25.0))
+            c = _ring_position(
+                rng, scene, ep, (26.0, 34.0), rng.uniform(*np.radians(preset.historic_arc_deg)), (5.0, 25.0)
+            )
             target = np.array([rng.uniform(-3, 3), rng.uniform(-1, 1), rng.uniform(3.0, 10.0)])
         elif kind == "distant":
             c = _street_position(rng, scene, ep, int(rng.integers(2)), (55.0, 95.0), (1.5, 8.0), lateral=4.0)

@@ -1,0 +1,155 @@
+"""`histscene build` end to end on the tiny demo, every classical baseline scored on it, resume, own folders."""
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from baselines.registry import BASELINES, run_baseline
+from histscene.build import register as register_stage
+from histscene.build.pipeline import STAGES, build
+from histscene.build.run import build_scene, local_scene_config
+from histscene.config import get_scene_config
+from histscene.evaluation import evaluate
+from histscene.layout import SceneLayout
+
+BUILD_STAGES = ["ingest", "reconstruct", "align", "register", "split", "audit"]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("root")
+    build_scene("demo-tiny", root=root)
+    return SceneLayout.of("demo-tiny", root)
+
+
+def test_every_stage_finished_and_outputs_agree(tiny):
+    for stage in BUILD_STAGES:
+        marker = json.loads(tiny.stage_marker(stage).read_text())
+        assert marker["stage"] == stage and marker["seconds"] >= 0
+    audit = json.loads(tiny.audit.read_text())
+    # the reconstruction and the registered historic poses agree with the exact truth
+    assert audit["contemporary"]["registered_pct"] >= 60
+    assert audit["contemporary"]["errors_enu"]["rotation_deg"]["median"] < 1.0
+    assert audit["historic"]["registered"] >= 1
+    assert audit["historic"]["false_registrations"]["count"] == 0
+    assert audit["metric"] is True
+    reg = pd.read_parquet(tiny.registration)
+    splits = json.loads(tiny.splits.read_text())
+    gt = json.loads(tiny.ground_truth("test").read_text())
+    registered = sorted(reg.loc[reg.status == "registered", "image_id"])
+    assert splits["test"] == registered
+    assert sorted(splits["test"] + splits["train"]) == sorted(reg["image_id"])
+    assert sorted(gt["queries"]) == [f"demo-tiny/{i}" for i in registered]
+    assert gt["metric"] and gt["units"] == "m" and "(w, x, y, z)" in gt["pose_convention"]
+    # a failure stays a failure: no pose for a failed image
+    failed = reg[reg.status != "registered"]
+    assert failed[["qw", "tx"]].isna().all().all()
+    stats = json.loads(tiny.stats.read_text())
+    assert stats["test"] + stats["train"] == stats["historic"] == 8
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_every_baseline_is_scored(tiny, name, tmp_path):
+    pred = run_baseline(name, tiny, out=tmp_path / f"{name}.json")
+    summary = evaluate(pred, root=tiny.dir.parent, out_dir=tmp_path / "eval")
+    assert "demo-tiny" in summary["scenes"]
+    per_query = pd.read_csv(tmp_path / "eval" / "per_query.csv")
+    assert len(per_query) == len(json.loads(tiny.ground_truth("test").read_text())["queries"])
+    localised = per_query[per_query.status == "localised"]
+    if name == "sift_pnp":
+        # the same machinery as the ground truth on the same images: it must find the same poses again
+        assert len(localised) == len(per_query)
+        assert localised.rotation_error_deg.max() < 0.5 and localised.translation_error.max() < 0.5
+    else:  # retrieval always answers, with the pose of a contemporary image
+        assert len(localised) == len(per_query)
+        assert np.isfinite(localised.translation_error).all()
+
+
+def test_rerun_skips_finished_stages(tiny):
+    cfg = get_scene_config("demo-tiny")
+    results = build(cfg, tiny, stages=BUILD_STAGES)
+    assert all(r.skipped for r in results)
+
+
+def test_interrupted_registration_resumes(tiny, tmp_path, monkeypatch):
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    build(cfg, layout, stages=BUILD_STAGES, only=["register"], overwrite=True)  # a fresh registration ...
+    work = sorted(layout.registration_work.glob("*.json"))
+    kept = {p.name: p.read_text() for p in work[:3]}
+    for p in work[3:]:
+        p.unlink()  # ... of which only three images had finished when the run was stopped
+    layout.stage_marker("register").unlink()
+
+    real = register_stage.register_image
+    calls = []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the user presses Ctrl-C during the second remaining image
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(register_stage, "register_image", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build(cfg, layout, stages=BUILD_STAGES)
+    assert not layout.stage_marker("register").exists()
+    assert len(list(layout.registration_work.glob("*.json"))) == 4  # three kept + one finished before Ctrl-C
+
+    calls.clear()
+    monkeypatch.setattr(register_stage, "register_image", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    results = build(cfg, layout, stages=BUILD_STAGES)
+    assert [r.stage for r in results if not r.skipped] == ["register", "split", "audit"]
+    assert len(calls) == 8 - 4  # only the images without a finished result were registered again
+    for name, text in kept.items():
+        assert (layout.registration_work / name).read_text() == text
+    assert len(pd.read_parquet(layout.registration)) == 8
+    resumed = pd.read_parquet(layout.registration).drop(columns="seconds")
+    pd.testing.assert_frame_equal(resumed, pd.read_parquet(tiny.registration).drop(columns="seconds"))
+
+
+def _own_folders(tiny, tmp_path, with_gps):
+    c, h = tmp_path / "c", tmp_path / "h"
+    shutil.copytree(tiny.images_dir("contemporary"), c)
+    shutil.copytree(tiny.images_dir("historic"), h)
+    gps = None
+    if with_gps:
+        m = pd.read_parquet(tiny.manifest("contemporary"))
+        gps = tmp_path / "gps.csv"
+        pd.DataFrame({"image": m["path"].map(lambda p: p.split("/")[-1]), "lat": m["lat"], "lon": m["lon"]}).to_csv(
+            gps, index=False
+        )
+    return c, h, gps
+
+
+@pytest.mark.parametrize("with_gps", [False, True])
+def test_own_folders_with_and_without_gps(tiny, tmp_path, with_gps):
+    c, h, gps = _own_folders(tiny, tmp_path, with_gps)
+    root = tmp_path / "root"
+    build_scene("mine", root=root, contemporary=c, historic=h, gps=gps)
+    layout = SceneLayout.of("mine", root)
+    alignment = json.loads(layout.alignment.read_text())
+    gt = json.loads(layout.ground_truth("test").read_text())
+    assert alignment["metric"] is with_gps
+    assert gt["metric"] is with_gps
+    assert gt["units"] == ("m" if with_gps else "model units")
+    assert not layout.audit.exists() or "skipped" in json.loads(layout.audit.read_text())
+    if with_gps:
+        # the ENU origin is the mean GPS position; the scale is metric (camera spacing of a few metres)
+        s = alignment["scale_m_per_model_unit"]
+        assert np.isfinite(s) and s > 0
+        assert alignment["residual_horizontal_m"]["median"] < 8.0
+    # a second build of the same name reuses the saved config without the folder arguments
+    results = build_scene("mine", root=root)
+    assert set(results) == set(BUILD_STAGES)
+
+
+def test_stage_registry_is_complete():
+    import importlib
+
+    for name, module in STAGES.items():
+        assert callable(importlib.import_module(module).run), name
