@@ -48,7 +48,13 @@ class SourceConfig:
 class ReconstructConfig:
     max_image_size: int = 1024  # px, long side for SIFT extraction (COLMAP's default is 3200; 1024 is ample)
     max_num_features: int = 4096  # SIFT features per image
-    pairing: str = "auto"  # auto | exhaustive | spatial | sequential
+    pairing: str = "auto"  # auto | exhaustive | spatial | sequential | pano (stitch-aware, histscene/build/rigs.py)
+    pano_neighbours: int = 6  # pano pairing: nearest other panoramas whose frames are all paired (REGISTRATION.md)
+    focal_from_panoramas: bool = True  # pano pairing: focal prior from pure-rotation homographies in a panorama
+    pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position); see REGISTRATION.md
+    prior_sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior (street-level GPS, metres)
+    prior_sigma_up_m: float = 10.0  # one-sigma vertical error: no altitude in most sources, height is assumed
+    prior_height_m: float = 2.5  # assumed camera height above the origin for priors (car-mounted ~2.5 m)
     exhaustive_max_images: int = 40  # 'auto' goes exhaustive up to this many images (n²/2 pairs; see benchmark/)
     spatial_neighbours: int = 20  # GPS neighbours per image for spatial pairing
     spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart
@@ -68,7 +74,17 @@ class AlignConfig:
 
 @dataclass(kw_only=True)
 class RegisterConfig:
-    preprocess: str = "clahe"  # none | clahe: contrast normalisation for grey, low-contrast scans
+    preprocess: str = "clahe"  # none | clahe | gamma | gamma+clahe: tone normalisation for grey, faded scans
+    matching: str = "retrieval"  # global (one index of all observations) | retrieval (top-k frames, pairwise)
+    retrieval_top_k: int = 12  # retrieval: contemporary frames matched pairwise per historic photo
+    verify_max_error_px: float = 4.0  # retrieval: fundamental-matrix RANSAC threshold per pair, px
+    min_pair_inliers: int = 12  # retrieval: a frame contributes only with this many verified matches
+    propagate: bool = True  # joint registration: unregistered photos through registered historic ones
+    propagation_rounds: int = 2  # a photo registered through others can anchor more in the next round
+    border_frac: float = 0.0  # drop features this close to the edges (× size): mounts, captions (REGISTRATION.md)
+    upright: bool = False  # SIFT without orientation (archival views are upright; contemporary SIFT is not)
+    domain_size_pooling: bool = False  # DSP-SIFT descriptors for the historic photos
+    estimate_affine_shape: bool = False  # affine-adapted SIFT for the historic photos
     clahe_clip: float = 3.0  # CLAHE clip limit (OpenCV units)
     max_image_size: int = 1600  # px: historic photos get more resolution than contemporary ones
     max_num_features: int = 8192  # historic photos get more features
@@ -103,8 +119,8 @@ class NeuralConfig:
 @dataclass(kw_only=True)
 class BuildConfig:
     stages: list[str] = field(
-        default_factory=lambda: ["ingest", "reconstruct", "align", "register", "split", "audit"]
-    )  # stages that `histscene build` runs, in order (optional ones: filter, validate, neural)
+        default_factory=lambda: ["ingest", "reconstruct", "align", "register", "filter", "validate", "split", "audit"]
+    )  # stages that `histscene build` runs, in order (optional: neural, before validate)
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     register: RegisterConfig = field(default_factory=RegisterConfig)

@@ -15,7 +15,7 @@ from histscene.config import get_scene_config
 from histscene.evaluation import evaluate
 from histscene.layout import SceneLayout
 
-BUILD_STAGES = ["ingest", "reconstruct", "align", "register", "split", "audit"]
+BUILD_STAGES = ["ingest", "reconstruct", "align", "register", "filter", "validate", "split", "audit"]
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +40,11 @@ def test_every_stage_finished_and_outputs_agree(tiny):
     splits = json.loads(tiny.splits.read_text())
     gt = json.loads(tiny.ground_truth("test").read_text())
     registered = sorted(reg.loc[reg.status == "registered", "image_id"])
-    assert splits["test"] == registered
+    # test = registered poses accepted in review (here: the automatic pre-screen's proposals)
+    assert set(splits["test"]) <= set(registered) and splits["test"]
+    assert "pre-screen" in splits["how"]["test"]
     assert sorted(splits["test"] + splits["train"]) == sorted(reg["image_id"])
-    assert sorted(gt["queries"]) == [f"demo-tiny/{i}" for i in registered]
+    assert sorted(gt["queries"]) == [f"demo-tiny/{i}" for i in splits["test"]]
     assert gt["metric"] and gt["units"] == "m" and "(w, x, y, z)" in gt["pose_convention"]
     # a failure stays a failure: no pose for a failed image
     failed = reg[reg.status != "registered"]
@@ -103,7 +105,7 @@ def test_interrupted_registration_resumes(tiny, tmp_path, monkeypatch):
     calls.clear()
     monkeypatch.setattr(register_stage, "register_image", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
     results = build(cfg, layout, stages=BUILD_STAGES)
-    assert [r.stage for r in results if not r.skipped] == ["register", "split", "audit"]
+    assert [r.stage for r in results if not r.skipped] == BUILD_STAGES[BUILD_STAGES.index("register") :]
     assert len(calls) == 8 - 4  # only the images without a finished result were registered again
     for name, text in kept.items():
         assert (layout.registration_work / name).read_text() == text

@@ -63,14 +63,21 @@ def _stats(err: pd.DataFrame, extent: float) -> dict:
     }
 
 
+def _targets_quality(layout: SceneLayout) -> dict | None:
+    """Precision / recall of the filtered targets for 'sees the landmark' (None when the filter has not run)."""
+    if not layout.targets.exists():
+        return None
+    from histscene.features.truth import selection_quality
+
+    return selection_quality(layout)
+
+
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     if not layout.truth_cameras.exists():
         log.info("audit: no demo truth in this scene folder (only the demo has exact truth): skipped")
         return {"skipped": "no demo truth"}
     truth_df = pd.read_parquet(layout.truth_cameras)
-    truth = {
-        r.image_id: Pose.from_qt([r.qw, r.qx, r.qy, r.qz], [r.tx, r.ty, r.tz]) for r in truth_df.itertuples()
-    }
+    truth = {r.image_id: Pose.from_qt([r.qw, r.qx, r.qy, r.qz], [r.tx, r.ty, r.tz]) for r in truth_df.itertuples()}
     alignment = read_alignment(layout)
     model = load_model(layout, frame="enu")
     contemporary = read_manifest(layout, "contemporary").set_index("path")
@@ -138,6 +145,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             "per_image": err_h.round(4).to_dict(orient="records"),
         },
     }
+    report["targets"] = _targets_quality(layout)
     write_json(layout.audit, report)
     return {k: v for k, v in report.items() if k != "historic"} | {
         "historic": {k: v for k, v in report["historic"].items() if k != "per_image"}
@@ -174,6 +182,13 @@ def format_audit(report: dict) -> str:
         f"  alignment vs truth      : rotation {a['rotation_deg']:.3f}°, translation {a['translation_m']:.2f} m, "
         f"scale {a['scale_error_pct']:+.2f} %"
     )
+    t = report.get("targets")
+    if t:
+        lines.append(
+            f"  target filter           : kept {t.get('kept', '?')} contemporary images; precision "
+            f"{t.get('precision', float('nan')):.2f}, recall {t.get('recall', float('nan')):.2f}, ROC AUC "
+            f"{t.get('roc_auc_nearest_distance', float('nan')):.2f} for 'sees the landmark' ({t.get('embedder_used')})"
+        )
     fr = h["false_registrations"]
     lines.append(
         f"  false registrations     : {fr['count']} beyond ({fr['threshold']['rotation_deg']}°, "

@@ -102,8 +102,7 @@ def build_scene(
         print()
         print(
             f"Dataset: {s['contemporary']} contemporary, {s['historic']} historic, test {s['test']}, "
-            f"train {s['train']}, targets {s['targets']}"
-            + ("" if s["metric"] else "  [NON-METRIC: model units]")
+            f"train {s['train']}, targets {s['targets']}" + ("" if s["metric"] else "  [NON-METRIC: model units]")
         )
     print()
     print("Outputs:")
@@ -112,10 +111,15 @@ def build_scene(
         ("SfM model (ENU)", layout.enu_model_dir),
         ("alignment", layout.alignment),
         ("registration", layout.registration),
+        ("target filter", layout.targets_report),
+        ("validation", layout.validation),
+        ("review page", layout.review_page),
         ("splits", layout.splits),
         ("ground truth", layout.ground_truth("test")),
         ("audit", layout.audit),
     ):
         if path.exists():
             print(f"  {label:<16} {path}")
+    if layout.review_page.exists():
+        print(f"\nReview the historic poses: histscene review {cfg.name} --serve" + (f" --root {root}" if root else ""))
     return summaries

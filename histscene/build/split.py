@@ -52,11 +52,16 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     else:
         unknown = sorted(set(accepted) - set(registered["image_id"]))
         if unknown:
-            log.warning(
-                f"split: accepted image(s) without a registered pose are left out of test: {unknown[:5]}"
-            )
+            log.warning(f"split: accepted image(s) without a registered pose are left out of test: {unknown[:5]}")
         test = sorted(set(accepted) & set(registered["image_id"]))
-        how_test = "accepted in review (validation/decisions.json)"
+        from histscene.review.decisions import summary as decision_counts
+
+        counts = decision_counts(layout)
+        how_test = (
+            f"accepted in review (validation/decisions.json: {counts.get('accept_by_person', 0)} accepted by a "
+            f"person, {counts.get('accept_by_prescreen', 0)} proposed by the automatic pre-screen and not yet "
+            f"reviewed; {counts.get('reject_by_person', 0) + counts.get('reject_by_prescreen', 0)} rejected)"
+        )
     train = sorted(set(historic["image_id"]) - set(test))
     targets, how_targets = _targets(layout, contemporary)
 

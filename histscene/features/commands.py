@@ -29,10 +29,6 @@ def _filter_targets(args) -> int:
     )
     print(f"kept {c['kept']} of {c['contemporary_readable']} readable contemporary images "
           f"({c['contemporary_unreadable']} unreadable; {c['historic_unreadable']} historic unreadable)")  # fmt: skip
-    for emb, check in report.get("truth_check", {}).get("by_embedder", {}).items():
-        if check.get("available", True):
-            print(f"demo truth, {emb}: precision {check['precision']}, recall {check['recall']}, "
-                  f"ROC AUC {check['roc_auc_nearest_distance']}")  # fmt: skip
     print(f"wrote {layout.targets}, {layout.targets_report}")
     return 0
 
