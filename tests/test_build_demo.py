@@ -10,7 +10,7 @@ import pytest
 from baselines.registry import BASELINES, run_baseline
 from histscene.build import register as register_stage
 from histscene.build.pipeline import STAGES, build
-from histscene.build.run import build_scene, local_scene_config
+from histscene.build.run import build_scene
 from histscene.config import get_scene_config
 from histscene.evaluation import evaluate
 from histscene.layout import SceneLayout
