@@ -17,6 +17,13 @@ def register(sub) -> None:
     run.add_argument("--split", default="test")
     run.add_argument("-o", "--out", type=Path, help="predictions file (default: <scene>/predictions/<name>.json)")
     run.set_defaults(func=_run)
+    pub = verbs.add_parser("publish", help="run every baseline on a scene, score them, write the leaderboard")
+    pub.add_argument("scene", help="scene name (a folder under --root)")
+    pub.add_argument("--root", help="parent folder of scene folders")
+    pub.add_argument("--split", default="test")
+    pub.add_argument("--only", nargs="+", metavar="NAME", help="these baselines only")
+    pub.add_argument("-o", "--out", type=Path, default=Path("leaderboards"), help="leaderboard folder")
+    pub.set_defaults(func=_publish)
     p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
 
 
@@ -36,4 +43,13 @@ def _run(args) -> int:
     out = run_baseline(args.name, SceneLayout.of(args.scene, args.root), split=args.split, out=args.out)
     root = f" --root {args.root}" if args.root else ""
     print(f"predictions written to {out}\nscore them with: histscene eval {out}{root}")
+    return 0
+
+
+def _publish(args) -> int:
+    from baselines.publish import publish
+    from histscene.layout import SceneLayout
+
+    result = publish(SceneLayout.of(args.scene, args.root), args.out, names=args.only, split=args.split)
+    print(f"leaderboard written to {args.out}: {', '.join(result['files'])}")
     return 0

@@ -54,8 +54,10 @@ def get_baseline(name: str):
 
 def run_baseline(name: str, layout: SceneLayout, *, split: str = "test", out: Path | None = None, **options) -> Path:
     """Run baseline ``name`` on a scene folder and write its predictions.json; returns the file's path."""
+    from histscene.build.pipeline import quiet_colmap
     from histscene.evaluation import write_predictions
 
+    quiet_colmap(log.isEnabledFor(logging.DEBUG))
     predict = get_baseline(name)
     t0 = time.perf_counter()
     result: BaselineOutput = predict(layout=layout, split=split, **options)

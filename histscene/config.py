@@ -116,11 +116,13 @@ class NeuralConfig:
     preset: str = "cpu"  # tiny | cpu | full (see histscene.neural)
 
 
+# the stages `histscene build` runs by default (histscene.build.pipeline.STAGES has them all)
+DEFAULT_STAGES = ("ingest", "reconstruct", "align", "register", "filter", "validate", "split", "audit")
+
+
 @dataclass(kw_only=True)
 class BuildConfig:
-    stages: list[str] = field(
-        default_factory=lambda: ["ingest", "reconstruct", "align", "register", "filter", "validate", "split", "audit"]
-    )  # stages that `histscene build` runs, in order (optional: neural, before validate)
+    stages: list[str] = field(default_factory=lambda: list(DEFAULT_STAGES))  # run in order; `neural` is optional
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     register: RegisterConfig = field(default_factory=RegisterConfig)

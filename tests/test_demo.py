@@ -220,7 +220,8 @@ def test_crop_resize_and_border_update_the_intrinsics_exactly():
         grain_sigma=(0, 0), vignetting=(0, 0), dust=(0, 0), scratches=(0, 0), border_fraction=(0.04, 0.04),
         crop_fraction=(0.1, 0.1),
     )  # fmt: skip
-    preset = dataclasses.replace(preset, historic_process=clean)
+    # downsampled historic views (as in the default preset), so resampling blur does not bias the phase check
+    preset = dataclasses.replace(preset, historic_process=clean, historic_long_side=(240, 400))
     shots = [s for s in plan_shots(scene, preset, 0, roles=("historic",)) if s.kind in ("square", "elevated")]
     for shot in shots[:3]:
         img, k, mask = make_image(scene, shot, preset, 0)

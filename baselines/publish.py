@@ -1,0 +1,35 @@
+"""Run every reference baseline on a built scene, score each, and write the leaderboard folder.
+
+    histscene baseline publish demo --out leaderboards
+
+writes ``<out>/summaries/<baseline>/{summary.json, per_query.csv}`` (the evaluator's outputs, kept so the
+tables can be rebuilt with ``histscene leaderboard <out>/summaries/*/summary.json --out <out>``) and the tables
+and plots of ``histscene leaderboard`` in ``<out>``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from baselines.registry import BASELINES, run_baseline
+from histscene.layout import SceneLayout
+
+log = logging.getLogger("baselines.publish")
+
+
+def publish(layout: SceneLayout, out_dir: Path, *, names: list[str] | None = None, split: str = "test") -> dict:
+    """Run ``names`` (default: every baseline) on the scene and build the leaderboard in ``out_dir``."""
+    from histscene.evaluation import evaluate
+    from histscene.evaluation.leaderboard import build_leaderboard
+
+    names = list(names or BASELINES)
+    out_dir = Path(out_dir)
+    summaries = []
+    for name in names:
+        pred = run_baseline(name, layout, split=split)
+        result_dir = out_dir / "summaries" / name
+        evaluate(pred, root=layout.dir.parent, scene=layout.name, split=split, out_dir=result_dir)
+        summaries.append(result_dir / "summary.json")
+        log.info(f"publish: {name} scored -> {result_dir}")
+    return build_leaderboard(summaries, out_dir)

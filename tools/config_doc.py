@@ -1,0 +1,83 @@
+"""Regenerate docs/CONFIG.md from the config dataclasses (their field comments are the documentation).
+
+    python tools/config_doc.py
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import re
+from pathlib import Path
+
+from histscene import config as C
+from histscene.sources.local import LocalOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def table(cls, title: str) -> str:
+    body = inspect.getsource(cls)
+    lines = [f"### {title}", "", "| key | default | meaning |", "|---|---|---|"]
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            default = repr(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+            if dataclasses.is_dataclass(value):
+                continue  # a sub-table, documented on its own
+            default = repr(value)
+        else:
+            default = "required"
+        if f.name in ("sources", "build", "origin"):
+            continue
+        m = re.search(rf"^\s+{f.name}:[^\n]*?#\s*(.*)$", body, re.M)
+        meaning = (m.group(1) if m else "").replace("|", "\\|")
+        lines.append(f"| `{f.name}` | `{default}` | {meaning} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    demo = (ROOT / "histscene/scenes/demo.toml").read_text().strip()
+    parts = [
+        "# Scene configs",
+        "",
+        "A scene is described by a TOML file: the built-in ones live in `histscene/scenes/*.toml` (`histscene scenes`",
+        "lists them); `histscene build path/to/scene.toml` builds your own. The resolved config (defaults filled in) is",
+        "saved as `config.toml` in the scene folder. Unknown keys and wrong types are errors that name the key.",
+        "This page is generated from the config dataclasses by `python tools/config_doc.py`.",
+        "",
+        "```toml",
+        demo,
+        "```",
+        "",
+        "A stage reruns when the part of the config it depends on changes (`[[sources]]` for ingest, `[build.<stage>]`",
+        "for the others); every later stage then reruns too. Options of the remote sources (`mapillary`, `europeana`,",
+        "`commons`) are in [SOURCES.md](SOURCES.md); those of `demo` and `local` are below.",
+        "",
+        "## Reference",
+        "",
+        table(C.SceneConfig, "`[scene]`"),
+        table(C.Origin, "`[scene.origin]`"),
+        table(C.Area, "`[scene.area]`"),
+        table(C.SourceConfig, "`[[sources]]`"),
+        table(C.BuildConfig, "`[build]`"),
+        table(C.ReconstructConfig, "`[build.reconstruct]`"),
+        table(C.AlignConfig, "`[build.align]`"),
+        table(C.RegisterConfig, "`[build.register]`"),
+        table(C.FilterConfig, "`[build.filter]`"),
+        table(C.NeuralConfig, "`[build.neural]`"),
+        "### `[sources.options]` of the `demo` source",
+        "",
+        "| key | default | meaning |",
+        "|---|---|---|",
+        "| `preset` | `'default'` | `tiny` (tests: 24 + 8 images) or `default` (100 contemporary + 40 historic) |",
+        "| `seed` | `0` | every random choice of the generator: the same seed gives byte-identical images and truth |",
+        "",
+        table(LocalOptions, "`[sources.options]` of the `local` source"),
+    ]
+    (ROOT / "docs/CONFIG.md").write_text("\n".join(parts))
+
+
+if __name__ == "__main__":
+    main()
