@@ -1,0 +1,159 @@
+"""TensoRF training presets: kw-only dataclasses in a plain-dict registry.
+
+``tiny`` is for tests (seconds), ``cpu`` is the default on a laptop-class CPU (minutes), ``full`` holds the
+TensoRF paper-scale defaults (Chen et al. 2022, VM-192 / ``configs/*.txt``) and the IFFNeRF candidate-ray
+sizes, meant for a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+
+@dataclass(kw_only=True)
+class RayCacheConfig:
+    """The candidate-ray cache (paper Sec. 3.1, IFFNeRF's surface sampling)."""
+
+    num_points: int = 20_000  # G, IFFNeRF default
+    epochs: int = 4  # IFFNeRF: 4 epochs of the thresholded walk, tau recomputed each epoch
+    rounds: int = 200  # IFFNeRF: up to 200 proposal rounds per epoch
+    proposals_per_point: int = 5  # IFFNeRF: ~5 G proposals per round
+    walk_sigma_frac: float = 0.10  # half-normal step scale, share of the largest box side (METHOD.md)
+    percentile: float = 60.0  # paper Sec. 3.1: tau = 60th percentile of the current points' opacity
+    snap_to_surface: bool = True  # extra: move each walked point to the visible surface along its normal
+    snap_min_opacity: float = 0.5  # a snap ray must reach this opacity, else the point is resampled
+    normal_jitter_voxels: float = 0.5  # normals: gradient averaged over 8 jittered positions this far apart
+    samples_per_ray: int = 20  # IFFNeRF: 20 samples centred on the point when rendering a ray's colour
+    segment_voxels: float = 4.0  # length of that marched segment, in voxels of the final grid
+    seed: int = 0  # the cache is a deterministic function of (checkpoint, this config)
+
+
+@dataclass(kw_only=True)
+class TensorfConfig:
+    """One TensoRF (VM decomposition) training preset. Lengths in voxels unless a unit is given."""
+
+    name: str
+    # --- data
+    max_image_size: int = 800  # px, long side the training images are downscaled to (TensoRF Blender: 800)
+    holdout_every: int = 8  # every 8th contemporary image (by name) is held out: the LLFF/mip-NeRF convention
+    box_percentiles: tuple[float, float] = (2.0, 98.0)  # robust scene box from the sparse points, per axis
+    box_margin: float = 0.10  # box grown by this share of its size on each side (SfM points are sparse)
+    min_points: int = 20  # fewer sparse points than this cannot define a box: a clear error
+    # --- grids (TensoRF defaults: 128^3 -> 300^3, upsampled at 2000/3000/4000/5500/7000)
+    grid_init: int = 128  # voxels per side (cube root of the voxel count) at the start
+    grid_final: int = 300  # voxels per side after the last upsampling
+    upsample_steps: tuple[int, ...] = (2000, 3000, 4000, 5500, 7000)
+    alpha_mask_steps: tuple[int, ...] = (2000, 4000)  # TensoRF: alpha-mask pruning at these steps
+    alpha_mask_threshold: float = 1e-4  # TensoRF alpha_mask_thres (alpha of one step)
+    density_components: int = 16  # TensoRF n_lamb_sigma
+    app_components: int = 48  # TensoRF n_lamb_sh
+    app_dim: int = 27  # TensoRF data_dim_color
+    mlp_width: int = 128  # TensoRF featureC
+    feature_pe: int = 2  # TensoRF fea_pe
+    view_pe: int = 2  # TensoRF view_pe
+    # sigma = softplus(feature + shift). TensoRF's -10 relies on a white background to pull density up; with a
+    # learned background nothing does, and samples below the weight threshold get no colour gradient. None:
+    # derive the shift so that one sample step starts at opacity ``init_alpha`` (a thin fog filling the box).
+    density_shift: float | None = None
+    init_alpha: float = 0.01  # ~100 steps through the box keep every sample's weight above 1e-4
+    distance_scale: float = 25.0  # TensoRF: alpha = 1 - exp(-sigma * delta * 25), delta in box units
+    step_ratio: float = 0.5  # TensoRF: sample step = half a voxel
+    max_samples: int = 1024  # cap on samples per ray (TensoRF nSamples default 1e6 -> effectively box/step)
+    # --- background for rays leaving the box (street scenes are not object-centric)
+    background: str = "envmap"  # a key of histscene.neural.model.BACKGROUNDS
+    envmap_height: int = 64  # equirectangular env map rows (width = 2x); the sky / far facades
+    appearance_dim: int = 0  # per-image appearance code fed to the shading MLP (0: off)
+    # --- optimisation (TensoRF defaults)
+    steps: int = 30_000
+    batch_rays: int = 4096
+    lr_grid: float = 0.02
+    lr_mlp: float = 1e-3
+    lr_decay_ratio: float = 0.1  # learning rates decay exponentially to 0.1x over the run
+    l1_weight_initial: float = 8e-5  # TensoRF L1 on density before the first alpha mask
+    l1_weight_rest: float = 4e-5  # TensoRF L1 after it
+    # TensoRF uses TV only for forward-facing scenes (LLFF: 1.0). Measured here: at 0.1 its gradient outweighs
+    # the photometric one ~30x on a fresh grid and training stalls at the background-only PSNR.
+    tv_weight_density: float = 0.0
+    tv_weight_app: float = 0.0
+    # --- bookkeeping
+    checkpoint_every: int = 1000  # steps between resume checkpoints
+    eval_every: int = 1000  # steps between held-out PSNR measurements (the PSNR-vs-time curve)
+    eval_max_images: int = 4  # held-out images rendered at each eval_every (all at the end)
+    seed: int = 0
+    ray_cache: RayCacheConfig = field(default_factory=RayCacheConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """Short hash of the whole preset (a checkpoint stores it, and refuses another preset's)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TensorfConfig:
+        data = dict(data)
+        data["ray_cache"] = RayCacheConfig(**data.get("ray_cache", {}))
+        for key in ("box_percentiles", "upsample_steps", "alpha_mask_steps"):
+            data[key] = tuple(data[key])
+        return cls(**data)
+
+
+PRESETS: dict[str, TensorfConfig] = {
+    # seconds: for tests only
+    "tiny": TensorfConfig(
+        name="tiny",
+        max_image_size=48,
+        holdout_every=4,
+        grid_init=16,
+        grid_final=24,
+        upsample_steps=(30,),
+        alpha_mask_steps=(40,),
+        density_components=4,
+        app_components=8,
+        app_dim=12,
+        mlp_width=32,
+        max_samples=32,
+        envmap_height=8,
+        steps=80,
+        batch_rays=128,
+        init_alpha=0.05,  # a denser start fills the tiny box in fewer steps (measured: +2 dB at 80 steps)
+        lr_decay_ratio=0.3,  # a short run: decay less
+        checkpoint_every=20,
+        eval_every=30,
+        eval_max_images=2,
+        ray_cache=RayCacheConfig(num_points=200, epochs=2, rounds=10, samples_per_ray=8),
+    ),
+    # minutes on 2 CPU cores: METHOD.md's scale-down (grid 48^3 -> ~128^3, components 8/24, MLP 64)
+    "cpu": TensorfConfig(
+        name="cpu",
+        max_image_size=160,  # px: 160x120 training images keep ~0.5 M rays for ~100 photos
+        grid_init=48,
+        grid_final=128,
+        upsample_steps=(400, 800, 1200, 1800),
+        alpha_mask_steps=(500, 1500),
+        density_components=8,
+        app_components=16,
+        mlp_width=64,
+        step_ratio=1.0,  # one voxel per step: half the samples of TensoRF's 0.5 (measured: shading dominates)
+        max_samples=128,
+        envmap_height=32,
+        steps=3000,
+        batch_rays=512,  # measured ~2 s/step at 1024 rays x 128 samples on 2 shared cores: halved
+        checkpoint_every=250,
+        eval_every=250,
+        eval_max_images=3,
+        ray_cache=RayCacheConfig(num_points=2000, epochs=4, rounds=50),
+    ),
+    # the paper-scale defaults, for a GPU
+    "full": TensorfConfig(name="full"),
+}
+
+
+def get_preset(name: str) -> TensorfConfig:
+    """A copy of a named preset (``tiny``, ``cpu``, ``full``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown neural preset {name!r}; known: {', '.join(PRESETS)}")
+    return dataclasses.replace(PRESETS[name])

@@ -1,0 +1,226 @@
+"""The candidate-ray cache (paper Sec. 3.1): surface points, outward normals, isocell rays and their colours.
+
+Direction convention (one, everywhere): a ray ``j`` is ``(o_j, u_j, c_j)`` with origin ``o_j`` a surface point
+(ENU metres) and unit direction ``u_j`` pointing **from the surface point towards where a camera could be**
+(``u_j . n > 0`` for the point's outward normal ``n``). Its colour ``c_j`` is rendered by marching along
+``-u_j`` into the point, i.e. as a camera at ``o_j + s u_j`` looking back at the point sees it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from histscene.layout import SceneLayout, atomic_path
+from histscene.neural.config import RayCacheConfig
+from histscene.neural.model import TensoRF
+
+CACHE_FORMAT = "histscene-ray-cache/1"
+CONVENTION = (
+    "u points from the surface point towards where a camera could be (u . n > 0, n outward normal); "
+    "colour rendered marching along -u into the point; ENU metres"
+)
+ISOCELL_RINGS = (3, 9, 15)  # cells per ring: 27 directions (IFFNeRF / paper Sec. 3.1)
+
+
+def isocell_directions(rings: tuple[int, ...] = ISOCELL_RINGS) -> np.ndarray:
+    """The isocell hemisphere pattern around +z, (V, 3) unit vectors (V = 27 by default).
+
+    Ring ``i`` (1-based) of ``k`` rings has cell centres at disc radius ``(i - 1/2)/k`` and angles
+    ``(j + 1/2) 2 pi / n_i``, lifted to the hemisphere ``(R cos t, R sin t, sqrt(1 - R^2))``.
+    """
+    out = []
+    k = len(rings)
+    for i, n in enumerate(rings, start=1):
+        r = (i - 0.5) / k
+        for j in range(n):
+            t = (j + 0.5) * 2 * math.pi / n
+            out.append((r * math.cos(t), r * math.sin(t), math.sqrt(1 - r * r)))
+    return np.array(out)
+
+
+def rotate_to_normals(pattern: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Rotate a +z-centred pattern (V, 3) onto each unit normal (G, 3): (G, V, 3).
+
+    Uses the right-handed frame ``[t1, t2, n]`` with ``t1`` orthogonal to ``n``: a proper rotation taking +z to
+    ``n``, defined for every ``n`` (no antipodal special case needed).
+    """
+    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(helper, n)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    frame = np.stack([t1, t2, n], axis=-1)  # (G, 3, 3), columns t1 t2 n
+    return np.einsum("gij,vj->gvi", frame, pattern)
+
+
+@dataclass(frozen=True)
+class RayCache:
+    """The cached candidate rays of a scene (arrays float32 unless said)."""
+
+    points: np.ndarray  # (G, 3) surface points, ENU m
+    normals: np.ndarray  # (G, 3) outward unit normals
+    point_opacity: np.ndarray  # (G,) one-step opacity at the point
+    origins: np.ndarray  # (N, 3) ray origins = their surface point, N = G * V
+    directions: np.ndarray  # (N, 3) unit u (see CONVENTION)
+    colours: np.ndarray  # (N, 3) RGB in [0, 1], rendered along -u
+    ray_opacity: np.ndarray  # (N,) opacity accumulated by that colour render
+    point_index: np.ndarray  # (N,) int: which surface point a ray starts at
+    params: dict  # the RayCacheConfig, the threshold history, the checkpoint it came from, the convention
+
+
+def _opacity(model: TensoRF, x: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.cat([model.opacity(x[i : i + chunk]) for i in range(0, len(x), chunk)])
+
+
+def _initial_points(model: TensoRF, n: int, g: torch.Generator) -> torch.Tensor:
+    """Uniform in the occupied voxels of the alpha mask (uniform in the box when there is none)."""
+    lo, size = model.box_min.cpu(), model.size_m.cpu()
+    mask = model.alpha_mask.cpu()
+    if mask.numel() > 1 and mask.sum() > 0:
+        zyx = mask[0, 0].nonzero().float()  # (M, 3) voxel indices (z, y, x)
+        pick = zyx[torch.randint(0, len(zyx), (n,), generator=g)]
+        dims = torch.tensor(mask.shape[2:][::-1], dtype=torch.float32)  # X, Y, Z sample counts
+        xyz_idx = pick.flip(1) + torch.rand(n, 3, generator=g) - 0.5
+        return lo + (xyz_idx / (dims - 1)).clamp(0, 1) * size
+    return lo + torch.rand(n, 3, generator=g) * size
+
+
+def _normals(model: TensoRF, x: torch.Tensor, rc: RayCacheConfig, g: torch.Generator) -> torch.Tensor:
+    """n = -grad sigma / |grad sigma|, the gradient averaged over 8 jittered positions (G, 3)."""
+    grad = torch.zeros_like(x)
+    for _ in range(8):
+        jit = (torch.rand(x.shape, generator=g) - 0.5) * 2 * rc.normal_jitter_voxels * model.voxel_m
+        xj = (x + jit.to(x.device)).detach().requires_grad_(True)
+        (gj,) = torch.autograd.grad(model.density(xj).sum(), xj)
+        grad += gj
+    n = -grad
+    norm = n.norm(dim=1, keepdim=True)
+    fallback = torch.tensor([0.0, 0.0, 1.0], device=x.device).expand_as(n)  # flat density: up (documented)
+    return torch.where(norm > 1e-12, n / norm.clamp_min(1e-12), fallback)
+
+
+@torch.no_grad()
+def _march(model: TensoRF, start: torch.Tensor, dirs: torch.Tensor, length: float, n: int, chunk: int = 16384):
+    far = torch.full((len(start),), float(length), device=start.device)
+    outs = []
+    for i in range(0, len(start), chunk):
+        s = slice(i, i + chunk)
+        outs.append(
+            model.render_rays(
+                start[s], dirs[s], t_range=(torch.zeros_like(far[s]), far[s]), n_samples=n, background=False
+            )
+        )
+    return {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
+
+
+def build_ray_cache(model: TensoRF, rc: RayCacheConfig, *, progress: bool = True) -> RayCache:
+    """Sample G surface points by the thresholded random walk, then 27 isocell rays each (deterministic)."""
+    from tqdm import tqdm
+
+    model.eval()
+    dev = model.box_min.device
+    g = torch.Generator().manual_seed(rc.seed)
+    lo, hi = model.box_min.cpu(), model.box_max.cpu()
+    largest = float((hi - lo).max())
+    x = _initial_points(model, rc.num_points, g)
+    taus, acceptance = [], []
+    bar = tqdm(total=rc.epochs * rc.rounds, disable=not progress, desc="surface walk")
+    for _ in range(rc.epochs):
+        tau = float(torch.quantile(_opacity(model, x.to(dev)).cpu(), rc.percentile / 100))
+        taus.append(tau)
+        accepted = 0
+        for _ in range(rc.rounds):
+            u = torch.nn.functional.normalize(
+                torch.randn(rc.num_points, rc.proposals_per_point, 3, generator=g), dim=-1
+            )
+            r = torch.randn(rc.num_points, rc.proposals_per_point, 1, generator=g).abs() * rc.walk_sigma_frac * largest
+            prop = torch.minimum(torch.maximum(x[:, None] + r * u, lo), hi)
+            a = _opacity(model, prop.reshape(-1, 3).to(dev)).cpu().view(rc.num_points, -1)
+            ok = a >= tau
+            has = ok.any(1)
+            first = ok.float().argmax(1)
+            x = torch.where(has[:, None], prop[torch.arange(rc.num_points), first], x)
+            accepted += int(has.sum())
+            bar.update()
+        acceptance.append(accepted / (rc.rounds * rc.num_points))
+    bar.close()
+
+    xd = x.to(dev)
+    normals = _normals(model, xd, rc, g)
+    snapped_share = None
+    if rc.snap_to_surface:
+        # march from just outside the point back along -n; the expected termination is the visible surface
+        lift = 0.05 * largest
+        out = _march(model, xd + lift * normals, -normals, 2 * lift, 64)
+        ok = out["opacity"] >= rc.snap_min_opacity
+        depth = out["depth"] / out["opacity"].clamp_min(1e-6)
+        xs = xd + lift * normals - depth[:, None] * normals
+        snapped_share = float(ok.float().mean())
+        if ok.any():
+            good = ok.nonzero().view(-1).cpu()
+            refill = good[torch.randint(0, len(good), (int((~ok).sum()),), generator=g)]
+            xs = xs.clone()
+            xs[~ok] = xs[refill.to(dev)]
+            xd = xs
+            normals = _normals(model, xd, rc, g)
+
+    pattern = isocell_directions()
+    n_np = normals.detach().cpu().numpy().astype(np.float64)
+    dirs = rotate_to_normals(pattern, n_np)  # (G, V, 3)
+    g_count, v_count = dirs.shape[:2]
+    origins = np.repeat(xd.detach().cpu().numpy(), v_count, axis=0)
+    u = dirs.reshape(-1, 3)
+    seg = rc.segment_voxels * model.voxel_m
+    ut = torch.as_tensor(u, dtype=torch.float32, device=dev)
+    ot = torch.as_tensor(origins, dtype=torch.float32, device=dev)
+    out = _march(model, ot + ut * seg / 2, -ut, seg, rc.samples_per_ray)
+    colours = (out["rgb"] / out["opacity"].clamp_min(1e-3)[:, None]).clamp(0, 1)
+    params = {
+        "format": CACHE_FORMAT,
+        "convention": CONVENTION,
+        "config": {k: getattr(rc, k) for k in rc.__dataclass_fields__},
+        "num_points": g_count,
+        "rays_per_point": v_count,
+        "tau_per_epoch": taus,
+        "acceptance_per_epoch": acceptance,
+        "snapped_share": snapped_share,
+        "segment_m": seg,
+        "opacity": "one render step: 1 - exp(-sigma * step * distance_scale)",
+    }
+    return RayCache(
+        points=xd.detach().cpu().numpy().astype(np.float32),
+        normals=n_np.astype(np.float32),
+        point_opacity=_opacity(model, xd).cpu().numpy().astype(np.float32),
+        origins=origins.astype(np.float32),
+        directions=u.astype(np.float32),
+        colours=colours.cpu().numpy().astype(np.float32),
+        ray_opacity=out["opacity"].cpu().numpy().astype(np.float32),
+        point_index=np.repeat(np.arange(g_count), v_count),
+        params=params,
+    )
+
+
+def save_ray_cache(path, cache: RayCache) -> None:
+    """Write the cache as one .npz atomically (arrays + ``params`` as a JSON string)."""
+    arrays = {k: getattr(cache, k) for k in RayCache.__dataclass_fields__ if k != "params"}
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, params=np.array(json.dumps(cache.params, default=float)), **arrays)
+
+
+def load_ray_cache(layout: SceneLayout) -> RayCache:
+    """The scene's candidate-ray cache (``layout.ray_cache``), checked for format."""
+    path = layout.ray_cache
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no candidate-ray cache for scene {layout.name!r} (run `histscene neural`)")
+    with np.load(path) as z:
+        params = json.loads(str(z["params"]))
+        if params.get("format") != CACHE_FORMAT:
+            raise ValueError(f"{path}: format {params.get('format')!r} is not {CACHE_FORMAT!r}")
+        arrays = {k: z[k] for k in RayCache.__dataclass_fields__ if k != "params"}
+    return RayCache(params=params, **arrays)

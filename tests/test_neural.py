@@ -1,0 +1,244 @@
+"""The neural scene: TensoRF training / resume / rendering and the candidate-ray cache, on a tiny analytic scene."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from histscene.layout import SceneLayout
+from histscene.neural import load_ray_cache, load_renderer, synthetic
+from histscene.neural.config import PRESETS, get_preset
+from histscene.neural.data import load_scene, scene_box
+from histscene.neural.rays import build_ray_cache, isocell_directions, rotate_to_normals
+from histscene.neural.render import build_neural_scene, load_model
+from histscene.neural.train import psnr, train
+
+W, H = 40, 30
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    layout = SceneLayout.of("syn", tmp_path_factory.mktemp("neural"))
+    cams = synthetic.write_scene(layout, num_images=12, width=W, height=H, num_points=300)
+    summary = build_neural_scene(layout, "tiny", progress=False)
+    return layout, cams, summary
+
+
+def _small(steps=12, **kw):
+    return dataclasses.replace(
+        get_preset("tiny"),
+        steps=steps,
+        checkpoint_every=5,
+        eval_every=6,
+        upsample_steps=(6,),
+        alpha_mask_steps=(8,),
+        **kw,
+    )
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def test_isocell_pattern_has_27_unit_directions_on_three_rings():
+    p = isocell_directions()
+    assert p.shape == (27, 3)
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 1, atol=1e-12)
+    polar = np.degrees(np.arccos(p[:, 2]))
+    rings = [np.unique(polar.round(1)) for polar in (polar[:3], polar[3:12], polar[12:])]
+    assert [r.tolist() for r in rings] == [[9.6], [30.0], [56.4]]
+
+
+@pytest.mark.parametrize("normal", [(0, 0, 1), (0, 0, -1), (1, 0, 0), (0.3, -0.8, 0.52), (0, -1, 1e-9)])
+def test_rotated_pattern_stays_in_the_normals_hemisphere_and_rigid(normal):
+    n = np.array([normal], float)
+    n /= np.linalg.norm(n)
+    p = isocell_directions()
+    d = rotate_to_normals(p, n)[0]
+    assert ((d @ n[0]) > 0.5).all()  # the widest ring is 56.4 deg off the normal: cos > 0.55
+    np.testing.assert_allclose(d @ d.T, p @ p.T, atol=1e-12)  # a rotation preserves all angles
+    np.testing.assert_allclose(d[:3].sum(0) / np.linalg.norm(d[:3].sum(0)), n[0], atol=1e-9)
+
+
+def test_scene_box_is_robust_and_refuses_too_few_points():
+    cfg = get_preset("tiny")
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, size=(500, 3))
+    pts[0] = (1e4, 0, 0)  # one wild outlier must not blow the box up
+    lo, hi = scene_box(pts, cfg, "test")
+    assert hi[0] < 2 and lo[0] > -2
+    with pytest.raises(ValueError, match="min_points"):
+        scene_box(pts[:5], cfg, "model.bin")
+
+
+def test_missing_image_is_a_clear_error(tmp_path):
+    layout = SceneLayout.of("gone", tmp_path)
+    synthetic.write_scene(layout, num_images=4, width=16, height=12, num_points=100)
+    (layout.images_dir("contemporary") / "c002.png").unlink()
+    with pytest.raises(FileNotFoundError, match="c002.png"):
+        load_scene(layout, get_preset("tiny"))
+
+
+def test_presets_are_distinct_and_full_is_the_paper_scale():
+    assert set(PRESETS) == {"tiny", "cpu", "full"}
+    full = PRESETS["full"]
+    assert (full.grid_init, full.grid_final, full.density_components, full.app_components) == (128, 300, 16, 48)
+    assert len({p.digest() for p in PRESETS.values()}) == 3
+    with pytest.raises(ValueError, match="unknown neural preset"):
+        get_preset("huge")
+
+
+# --------------------------------------------------------------------------- training and rendering
+
+
+def test_training_beats_a_constant_image_on_heldout_views(scene):
+    layout, _, summary = scene
+    assert summary["status"] == "done"
+    data = load_scene(layout, get_preset("tiny"))
+    const = np.mean([psnr(np.broadcast_to(v.rgb.mean((0, 1)), v.rgb.shape), v.rgb) for v in data.test])
+    assert summary["heldout_psnr_db"] > const + 1.0
+
+
+def test_render_at_a_training_pose_matches_the_true_depth(scene):
+    layout, cams, _ = scene
+    name, pose, K = cams[0]
+    out = load_renderer(layout).render(pose, K, W, H)
+    assert out["rgb"].shape == (H, W, 3) and out["depth"].shape == (H, W) and out["opacity"].shape == (H, W)
+    assert out["rgb"].min() >= 0 and out["rgb"].max() <= 1
+    _, true_depth = synthetic.render(pose, K, W, H)
+    sel = (out["opacity"] > 0.5) & np.isfinite(true_depth)
+    assert sel.mean() > 0.3
+    rel = np.abs(out["depth"][sel] - true_depth[sel]) / true_depth[sel]
+    assert np.median(rel) < 0.6  # the tiny preset is still foggy after 80 steps; benchmark/ measures accuracy
+
+
+def test_rerun_skips_and_other_preset_or_scene_is_refused(scene, tmp_path):
+    layout, _, _ = scene
+    assert build_neural_scene(layout, "tiny", progress=False)["status"] == "skipped"
+    with pytest.raises(ValueError, match="preset"):
+        train(layout, _small(), progress=False)
+    other = SceneLayout.of("other", tmp_path)
+    synthetic.write_scene(other, num_images=6, width=16, height=12, num_points=100, seed=3)
+    other.neural_dir.mkdir(parents=True)
+    other.neural_checkpoint.write_bytes(layout.neural_checkpoint.read_bytes())
+    with pytest.raises(ValueError, match="another scene"):
+        train(other, "tiny", progress=False)
+
+
+def test_interrupted_training_resumes_to_the_same_model(tmp_path):
+    cfg = _small()
+    a, b = SceneLayout.of("a", tmp_path), SceneLayout.of("b", tmp_path)
+    for lay in (a, b):
+        synthetic.write_scene(lay, num_images=6, width=16, height=12, num_points=100)
+    train(a, cfg, progress=False)
+    first = train(b, cfg, progress=False, stop_after=7)
+    assert first["status"] == "interrupted" and b.neural_partial_checkpoint.exists()
+    assert not b.neural_checkpoint.exists()
+    assert train(b, cfg, progress=False)["status"] == "done"
+    assert not b.neural_partial_checkpoint.exists()
+    ma, _ = load_model(a, "cpu")
+    mb, _ = load_model(b, "cpu")
+    for (ka, va), (kb, vb) in zip(ma.state_dict().items(), mb.state_dict().items(), strict=True):
+        assert ka == kb
+        torch.testing.assert_close(va, vb, msg=f"parameter {ka} differs after resume")
+
+
+# --------------------------------------------------------------------------- ray cache
+
+
+def test_ray_cache_is_written_with_its_convention_and_in_the_hemisphere(scene):
+    layout, _, _ = scene
+    cache = load_ray_cache(layout)
+    g = get_preset("tiny").ray_cache.num_points
+    assert cache.points.shape == (g, 3) and cache.directions.shape == (g * 27, 3)
+    assert "u points from the surface point" in cache.params["convention"]
+    np.testing.assert_allclose(np.linalg.norm(cache.directions, axis=1), 1, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(cache.normals, axis=1), 1, atol=1e-5)
+    dots = (cache.normals[cache.point_index] * cache.directions).sum(1)
+    assert (dots > 0.5).all()
+    np.testing.assert_array_equal(cache.origins, cache.points[cache.point_index])
+    assert ((cache.colours >= 0) & (cache.colours <= 1)).all()
+    lo, hi = (np.array(cache.params["checkpoint"]["step"]),) * 2
+    assert lo == hi == get_preset("tiny").steps
+
+
+def test_ray_cache_is_deterministic_from_its_seed(scene):
+    layout, _, _ = scene
+    model, _ = load_model(layout, "cpu")
+    rc = dataclasses.replace(get_preset("tiny").ray_cache, num_points=64, rounds=4)
+    c1 = build_ray_cache(model, rc, progress=False)
+    c2 = build_ray_cache(model, rc, progress=False)
+    c3 = build_ray_cache(model, dataclasses.replace(rc, seed=1), progress=False)
+    np.testing.assert_array_equal(c1.points, c2.points)
+    np.testing.assert_array_equal(c1.colours, c2.colours)
+    assert not np.array_equal(c1.points, c3.points)
+
+
+def test_ray_cache_points_lie_near_true_surfaces(scene):
+    """On the analytic scene even the tiny preset must put most points near a true surface."""
+    layout, _, _ = scene
+    cache = load_ray_cache(layout)
+    d = synthetic.surface_distance(cache.points.astype(float))
+    extent = float(np.linalg.norm(synthetic.BOXES[1:, 1] - synthetic.BOXES[1:, 0], axis=1).max())
+    assert np.mean(d < 0.1 * extent) > 0.5
+    assert math.isfinite(float(np.median(d)))
+
+
+# --------------------------------------------------------------------------- CLI and build stage
+
+
+def test_cli_render_writes_an_image_and_depth(scene, tmp_path, capsys):
+    from histscene.cli import main
+
+    layout, cams, _ = scene
+    _, pose, K = cams[1]
+    q, t = pose.qvec_wxyz, pose.translation
+    out = tmp_path / "view.png"
+    argv = [
+        "render",
+        layout.name,
+        "--root",
+        str(layout.dir.parent),
+        "--pose",
+        *map(str, [*q, *t]),
+        "--intrinsics",
+        str(K[0, 0]),
+        str(K[1, 1]),
+        str(K[0, 2]),
+        str(K[1, 2]),
+        "--size",
+        "24",
+        "18",
+        "-o",
+        str(out),
+    ]
+    assert main(argv) == 0
+    import cv2
+
+    assert cv2.imread(str(out)).shape == (18, 24, 3)
+    assert np.load(out.with_suffix(".depth.npy")).shape == (18, 24)
+    assert main(["render", layout.name, "--root", str(layout.dir.parent), "-o", str(out)]) == 2
+
+
+@pytest.mark.parametrize("verb", ["neural", "render"])
+def test_cli_help(verb, capsys):
+    from histscene.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([verb, "--help"])
+    assert exc.value.code == 0
+    assert "scene" in capsys.readouterr().out
+
+
+def test_build_stage_reuses_a_finished_checkpoint(scene):
+    from histscene.build import neural
+    from histscene.config import get_scene_config
+
+    layout, _, _ = scene
+    cfg = get_scene_config("demo-tiny")
+    cfg.build.neural.preset = "tiny"
+    summary = neural.run(scene=cfg, layout=layout)
+    assert summary["status"] == "skipped" and summary["ray_cache_rebuilt"] is False
