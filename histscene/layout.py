@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 ROOT_ENV = "HISTSCENE_ROOT"
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 DEFAULT_ROOT = "histscene-data"
 ROLES = ("contemporary", "historic")
 
@@ -269,6 +271,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     tmp = Path(tmp)
     try:
         yield tmp
+        if tmp.exists():  # mkstemp makes 0600 files; give the result the permissions a plain open() would
+            os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
