@@ -98,6 +98,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     role = truth_df.set_index("image_id")["role"]
     sees = truth_df.set_index("image_id")["sees_landmark"].astype(bool)
     n_cont = int((role == "contemporary").sum())
+    kind = truth_df.set_index("image_id")["kind"] if "kind" in truth_df else pd.Series("", index=role.index)
+    cont_seeing = [i for i in role.index if role[i] == "contemporary" and sees[i]]
     hist_seeing = [i for i in role.index if role[i] == "historic" and sees[i]]
     hist_reg_seeing = [i for i in hist_seeing if i in hist_est]
 
@@ -126,6 +128,10 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             "images": n_cont,
             "registered": len(cont_est),
             "registered_pct": 100.0 * len(cont_est) / max(n_cont, 1),
+            "see_landmark": len(cont_seeing),
+            "registered_pct_of_seeing": 100.0 * sum(i in cont_est for i in cont_seeing) / max(len(cont_seeing), 1),
+            "distractors_registered": int(sum(i in cont_est for i in role.index if kind[i] == "distractor")),
+            "distractors": int((kind == "distractor").sum()),
             "errors_enu": _stats(err_c, extent),
             "errors_after_best_sim3": _stats(fit_c, extent),
         },
@@ -159,7 +165,9 @@ def format_audit(report: dict) -> str:
     c, h = report["contemporary"], report["historic"]
     lines = [
         "Audit against the demo's exact truth (ENU frame, metres; after GPS alignment)",
-        f"  contemporary registered : {c['registered']}/{c['images']} ({c['registered_pct']:.1f} %)",
+        f"  contemporary registered : {c['registered']}/{c['images']} ({c['registered_pct']:.1f} %); "
+        f"{c.get('registered_pct_of_seeing', float('nan')):.1f} % of those seeing the landmark, "
+        f"{c.get('distractors_registered', '?')}/{c.get('distractors', '?')} distractor views",
         f"  historic registered     : {h['registered_seeing_landmark']}/{h['see_landmark']} of those seeing the "
         f"landmark ({h['registered_pct_of_seeing']:.1f} %); {h['registered']} registered in all",
     ]
