@@ -140,6 +140,12 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--images", type=int, default=48, help="synthetic scene: number of contemporary images")
     ap.add_argument("--steps", type=int, help="override the preset's step count (schedule steps beyond it dropped)")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep the scene and a finished checkpoint of this preset (rebuild only the ray cache if its "
+        "settings changed); training figures then come from that checkpoint's report",
+    )
     args = ap.parse_args()
     cfg = get_preset(args.preset)
     if args.steps:
@@ -150,14 +156,16 @@ def main() -> None:
             alpha_mask_steps=tuple(s for s in cfg.alpha_mask_steps if s < args.steps),
         )
     layout = SceneLayout.of(args.scene, args.root)
-    if args.scene == "synthetic":
+    if args.reuse:
+        pass
+    elif args.scene == "synthetic":
         from histscene.neural import synthetic
 
         synthetic.write_scene(layout, num_images=args.images, width=320, height=240, num_points=800)
     elif args.scene.startswith("demo"):
         write_demo_truth_model(layout, "tiny" if args.scene == "demo-tiny" else "default")
     t0 = time.perf_counter()
-    summary = build_neural_scene(layout, cfg, overwrite=True, progress=False)
+    summary = build_neural_scene(layout, cfg, overwrite=not args.reuse, progress=False)
     wall = time.perf_counter() - t0
     report = json.loads(layout.neural_report.read_text())
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -187,6 +195,7 @@ def main() -> None:
     depth_err = heldout_depth_error(layout, cfg, true_depth_fn(args.scene, layout))
     out = {
         "heldout_depth": depth_err,
+        "reused_checkpoint": bool(args.reuse),  # True: training figures (and peak RSS) not from this run
         "scene": args.scene,
         "preset": args.preset,
         "steps": cfg.steps,

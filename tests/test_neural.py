@@ -242,3 +242,75 @@ def test_build_stage_reuses_a_finished_checkpoint(scene):
     cfg.build.neural.preset = "tiny"
     summary = neural.run(scene=cfg, layout=layout)
     assert summary["status"] == "skipped" and summary["ray_cache_rebuilt"] is False
+
+
+# --------------------------------------------------------------------------- normals, regularisers
+
+
+def _planar_density_model(normal: np.ndarray, sharpness: float = 8.0):
+    """A TensoRF on the box [-1, 1]^3 m whose density falls across the plane n . x = 0 (solid on the -n side).
+
+    sigma = softplus(-k n . x + shift): the VM factors hold the linear function exactly (bilinear / linear
+    interpolation reproduces it), so the outward normal of every level set is exactly ``n``.
+    """
+    from histscene.neural.model import TensoRF
+
+    cfg = dataclasses.replace(get_preset("tiny"), density_components=2, density_shift=0.0)
+    model = TensoRF(cfg, [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [9, 11, 13], num_images=1)
+    res = model.resolution
+    ax = [torch.linspace(-1, 1, r) for r in res]
+    with torch.no_grad():
+        for p in (*model.density_plane, *model.density_line):
+            p.zero_()
+        # pair 0 is the XY plane times the Z line: comp 0 = -k (n_x x + n_y y) * 1, comp 1 = 1 * (-k n_z z)
+        yy, xx = torch.meshgrid(ax[1], ax[0], indexing="ij")
+        model.density_plane[0][0, 0] = -sharpness * (normal[0] * xx + normal[1] * yy)
+        model.density_line[0][0, 0, :, 0] = 1.0
+        model.density_plane[0][0, 1] = 1.0
+        model.density_line[0][0, 1, :, 0] = -sharpness * normal[2] * ax[2]
+    return model
+
+
+@pytest.mark.parametrize("normal", [(0, 0, 1), (0.3, -0.5, 0.81), (-1, 0, 0), (0, 0.6, -0.8)])
+def test_normals_point_out_of_an_analytic_solid(normal):
+    from histscene.neural.rays import _normals
+
+    n = np.array(normal, float) / np.linalg.norm(normal)
+    model = _planar_density_model(n)
+    pts = torch.rand(64, 3, generator=torch.Generator().manual_seed(0)) * 1.2 - 0.6
+    # the density really is larger on the -n side (the test's own premise)
+    assert (model.density(pts - 0.1 * torch.tensor(n, dtype=torch.float32)) > model.density(pts)).all()
+    rc = get_preset("tiny").ray_cache
+    got = _normals(model, pts, rc, torch.Generator().manual_seed(1)).numpy()
+    ang = np.degrees(np.arccos(np.clip(got @ n, -1, 1)))
+    assert ang.max() < 1.0
+
+
+def test_opacity_regularisers_push_alphas_toward_zero_or_one():
+    from histscene.neural.model import TensoRF
+
+    alpha = torch.tensor([[0.0, 0.01, 0.3, 0.7, 0.99]], requires_grad=True)
+    TensoRF.alpha_entropy(alpha).backward()
+    g = alpha.grad[0]
+    assert g[0] == 0  # an empty (or masked) sample is left alone
+    assert (g[1:3] > 0).all() and (g[3:] < 0).all()  # descent lowers thin fog, raises near-opaque samples
+    alpha.grad = None
+    TensoRF.alpha_l1(alpha).backward()
+    assert (alpha.grad > 0).all()
+
+
+def test_view_snap_lands_on_an_analytic_surface_with_the_outward_normal():
+    from histscene.neural.rays import build_ray_cache
+
+    n = np.array([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81])
+    model = _planar_density_model(n, sharpness=30.0)
+    rng = np.random.default_rng(0)
+    cams = rng.uniform(-0.8, 0.8, size=(20, 3)) * 0.5 + 0.6 * n  # viewpoints in the free half (+n side)
+    rc = dataclasses.replace(get_preset("tiny").ray_cache, num_points=100, rounds=3, snap_mode="view")
+    cache = build_ray_cache(model, rc, progress=False, viewpoints=cams)
+    assert cache.params["snap_mode"] == "view"
+    level = cache.points.astype(float) @ n
+    assert np.abs(level - np.median(level)).max() < 0.1  # one level set: a surface, not scattered fog
+    assert np.median(level) > -0.3  # the front of the solid (densities grow without bound into it)
+    ang = np.degrees(np.arccos(np.clip(cache.normals.astype(float) @ n, -1, 1)))
+    assert ang.max() < 2.0

@@ -25,6 +25,16 @@ class RayCacheConfig:
     percentile: float = 60.0  # paper Sec. 3.1: tau = 60th percentile of the current points' opacity
     snap_to_surface: bool = True  # extra: move each walked point to the visible surface along its normal
     snap_min_opacity: float = 0.5  # a snap ray must reach this opacity, else the point is resampled
+    # the snap ray starts this many voxels (final grid) out along the normal; it was 5 % of the largest box
+    # side (~1 m on the synthetic scene), which with noisy normals inside solids moved points off the surface
+    snap_lift_voxels: float = 4.0
+    snap_rounds: int = 2  # "normal" mode: snap, re-estimate the normal at the new point, snap again
+    # "view": the first surface seen from a training camera towards the walked point, normal oriented to that
+    # camera (walked points inside solids had inward normals: measured 80 deg median error); "normal": along n
+    snap_mode: str = "view"
+    normal_offset_voxels: float = (
+        2.0  # "view" mode: normals this far in front of the surface (measured: 36 deg vs 50 at 0)
+    )
     normal_jitter_voxels: float = 0.5  # normals: gradient averaged over 8 jittered positions this far apart
     samples_per_ray: int = 20  # IFFNeRF: 20 samples centred on the point when rendering a ray's colour
     segment_voxels: float = 4.0  # length of that marched segment, in voxels of the final grid
@@ -71,9 +81,17 @@ class TensorfConfig:
     batch_rays: int = 4096
     lr_grid: float = 0.02
     lr_mlp: float = 1e-3
+    # the env map is a grid too: at the MLP's 1e-3 it learnt the sky ~20x slower than the box grids, which
+    # then painted the sky into the top of the box as view-dependent floaters (measured on the synthetic scene)
+    lr_background: float = 0.02
     lr_decay_ratio: float = 0.1  # learning rates decay exponentially to 0.1x over the run
     l1_weight_initial: float = 8e-5  # TensoRF L1 on density before the first alpha mask
     l1_weight_rest: float = 4e-5  # TensoRF L1 after it
+    # The feature L1 above pulls features to 0, i.e. sigma to softplus(shift): with the derived shift that is
+    # the initial fog, not empty space. These act on the rendered sample opacities instead (0: off).
+    alpha_l1_weight: float = 0.0  # x mean over rays of the sum of sample alphas: empty space -> 0
+    alpha_entropy_weight: float = 0.0  # x mean over rays of the summed binary entropy of sample alphas (-> 0/1)
+    reg_start: int = 0  # step the two opacity regularisers start at (geometry forms from the fog first)
     # TensoRF uses TV only for forward-facing scenes (LLFF: 1.0). Measured here: at 0.1 its gradient outweighs
     # the photometric one ~30x on a fresh grid and training stalls at the background-only PSNR.
     tv_weight_density: float = 0.0
@@ -89,8 +107,13 @@ class TensorfConfig:
         return dataclasses.asdict(self)
 
     def digest(self) -> str:
-        """Short hash of the whole preset (a checkpoint stores it, and refuses another preset's)."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        """Short hash of the training preset (a checkpoint stores it, and refuses another preset's).
+
+        The ray-cache settings are left out: the cache is rebuilt from a finished checkpoint whenever they
+        change (``render.build_neural_scene`` compares them), which must not force a retrain.
+        """
+        data = {k: v for k, v in self.to_dict().items() if k != "ray_cache"}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
     @classmethod
     def from_dict(cls, data: dict) -> TensorfConfig:
@@ -121,10 +144,13 @@ PRESETS: dict[str, TensorfConfig] = {
         batch_rays=128,
         init_alpha=0.05,  # a denser start fills the tiny box in fewer steps (measured: +2 dB at 80 steps)
         lr_decay_ratio=0.3,  # a short run: decay less
+        lr_background=1e-3,  # in 80 steps a fast env map takes the blocks' pixels too (measured: 15 % opaque)
         checkpoint_every=20,
         eval_every=30,
         eval_max_images=2,
-        ray_cache=RayCacheConfig(num_points=200, epochs=2, rounds=10, samples_per_ray=8),
+        # "normal" snap: after 80 unregularised steps the box is still fog, and the median termination seen
+        # from a camera lies in that fog (measured: 15 % of points near a surface vs > 50 %)
+        ray_cache=RayCacheConfig(num_points=200, epochs=2, rounds=10, samples_per_ray=8, snap_mode="normal"),
     ),
     # minutes on 2 CPU cores: METHOD.md's scale-down (grid 48^3 -> ~128^3, components 8/24, MLP 64)
     "cpu": TensorfConfig(
@@ -133,7 +159,8 @@ PRESETS: dict[str, TensorfConfig] = {
         grid_init=48,
         grid_final=128,
         upsample_steps=(400, 800, 1200, 1800),
-        alpha_mask_steps=(500, 1500),
+        # earlier than TensoRF's 2000/4000: pruning the emptied sky halves the samples (measured)
+        alpha_mask_steps=(250, 600, 1500),
         density_components=8,
         app_components=16,
         mlp_width=64,
@@ -142,6 +169,11 @@ PRESETS: dict[str, TensorfConfig] = {
         envmap_height=32,
         steps=3000,
         batch_rays=512,  # measured ~2 s/step at 1024 rays x 128 samples on 2 shared cores: halved
+        # the synthetic scene grew sky-coloured floaters in the empty top of the box without these (measured)
+        init_alpha=0.003,  # a thinner start leaves the sky to the env map from step 0 (measured)
+        alpha_l1_weight=1e-3,
+        alpha_entropy_weight=1e-3,
+        reg_start=100,
         checkpoint_every=250,
         eval_every=250,
         eval_max_images=3,

@@ -57,6 +57,18 @@ def read_model(layout: SceneLayout):
     return pycolmap.Reconstruction(str(path))
 
 
+def camera_centres(layout: SceneLayout) -> np.ndarray:
+    """Centres (M, 3) ENU metres of the posed images of the ENU model (the viewpoints of the ray-cache snap)."""
+    rec = read_model(layout)
+    out = []
+    for im in rec.images.values():
+        if im.has_pose:
+            rigid = im.cam_from_world()
+            r, t = np.asarray(rigid.rotation.matrix()), np.asarray(rigid.translation)
+            out.append(-r.T @ t)
+    return np.array(out, dtype=np.float64).reshape(-1, 3)
+
+
 def scene_box(points: np.ndarray, cfg: TensorfConfig, where: str) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box (min, max), each (3,), from sparse points (N, 3) by robust per-axis percentiles."""
     points = np.asarray(points, float).reshape(-1, 3)

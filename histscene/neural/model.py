@@ -127,8 +127,11 @@ class TensoRF(nn.Module):
         return [*self.density_plane, *self.density_line, *self.app_plane, *self.app_line]
 
     def network_parameters(self) -> list[nn.Parameter]:
-        params = [*self.basis.parameters(), *self.mlp.parameters(), *self.background.parameters()]
+        params = [*self.basis.parameters(), *self.mlp.parameters()]
         return params + ([self.codes.weight] if self.codes is not None else [])
+
+    def background_parameters(self) -> list[nn.Parameter]:
+        return list(self.background.parameters())
 
     @property
     def size_m(self) -> torch.Tensor:
@@ -247,12 +250,15 @@ class TensoRF(nn.Module):
         t_range: tuple[torch.Tensor, torch.Tensor] | None = None,
         n_samples: int | None = None,
         background: bool = True,
+        with_alpha: bool = False,
     ) -> dict[str, torch.Tensor]:
         """Volume-render rays (origins (B, 3) ENU metres, unit dirs (B, 3)).
 
         Returns ``rgb`` (B, 3) in [0, 1], ``depth`` (B,) expected ray distance in metres of the box content
         (not normalised by opacity), ``opacity`` (B,). ``jitter`` (a generator) randomises sample offsets
         (training); ``t_range`` replaces the box intersection by explicit (near, far) (B,) metres.
+        ``with_alpha`` adds ``alpha`` (B, n), the sample opacities (for the opacity regularisers), their
+        compositing ``weights`` (B, n) and the sample distances ``t`` (B, n) metres.
         """
         b = len(origins)
         if t_range is None:
@@ -297,7 +303,10 @@ class TensoRF(nn.Module):
         if background:
             rgb_map = rgb_map + (1 - acc)[:, None] * self.background(dirs)
         depth = (weights * t).sum(-1)
-        return {"rgb": rgb_map.clamp(0, 1), "depth": depth, "opacity": acc}
+        out = {"rgb": rgb_map.clamp(0, 1), "depth": depth, "opacity": acc}
+        if with_alpha:
+            out["alpha"], out["weights"], out["t"] = alpha, weights, t
+        return out
 
     # ------------------------------------------------------------------ regularisers
     def density_l1(self) -> torch.Tensor:
@@ -305,6 +314,21 @@ class TensoRF(nn.Module):
         return sum(
             p.abs().mean() + line.abs().mean() for p, line in zip(self.density_plane, self.density_line, strict=True)
         )
+
+    @staticmethod
+    def alpha_l1(alpha: torch.Tensor) -> torch.Tensor:
+        """Mean over rays of the summed sample opacities ``alpha`` (B, n): pushes empty space to zero."""
+        return alpha.sum(-1).mean()
+
+    @staticmethod
+    def alpha_entropy(alpha: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
+        """Mean over rays of the summed binary entropy (nats) of sample opacities (B, n): each toward 0 or 1.
+
+        Only samples with some opacity count (masked or empty samples have alpha = 0 and no gradient).
+        """
+        a = alpha.clamp(eps, 1 - eps)
+        h = -(a * torch.log(a) + (1 - a) * torch.log(1 - a))
+        return torch.where(alpha > eps, h, torch.zeros_like(h)).sum(-1).mean()
 
     @staticmethod
     def _tv(planes) -> torch.Tensor:

@@ -119,8 +119,80 @@ def _march(model: TensoRF, start: torch.Tensor, dirs: torch.Tensor, length: floa
     return {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
 
 
-def build_ray_cache(model: TensoRF, rc: RayCacheConfig, *, progress: bool = True) -> RayCache:
-    """Sample G surface points by the thresholded random walk, then 27 isocell rays each (deterministic)."""
+def _snap_along_normal(model, xd, normals, rc, g, viewpoints):
+    """Move points (G, 3) to the surface met marching back along -n from ``snap_lift_voxels`` outside."""
+    lift = rc.snap_lift_voxels * model.voxel_m
+    share = None
+    for _ in range(rc.snap_rounds):
+        out = _march(model, xd + lift * normals, -normals, 2 * lift, max(8, int(4 * rc.snap_lift_voxels)))
+        ok = out["opacity"] >= rc.snap_min_opacity
+        depth = out["depth"] / out["opacity"].clamp_min(1e-6)
+        xs = xd + lift * normals - depth[:, None] * normals
+        share = float(ok.float().mean())
+        if not ok.any():
+            break
+        xd = _refill(xs, ok, g)
+        normals = _normals(model, xd, rc, g)
+    return xd, normals, share
+
+
+def _snap_from_viewpoints(model, xd, normals, rc, g, viewpoints):
+    """Move each point to the first surface seen from a random viewpoint (M, 3) towards it; orient n to it.
+
+    A point the walk leaves inside a solid (where the density of never-seen interiors may fall inwards, so
+    that -grad sigma points in) becomes the visible surface in front of it, and the normal is flipped where
+    it faces away from the viewpoint that sees the surface.
+    """
+    dev = xd.device
+    vp = torch.as_tensor(np.asarray(viewpoints), dtype=torch.float32, device=dev)
+    cam = vp[torch.randint(0, len(vp), (len(xd),), generator=g).to(dev)]
+    dirs = torch.nn.functional.normalize(xd - cam, dim=-1)
+    outs = []
+    with torch.no_grad():
+        for i in range(0, len(xd), 8192):
+            s = slice(i, i + 8192)
+            o = model.render_rays(cam[s], dirs[s], background=False, with_alpha=True)
+            # the median termination (accumulated opacity crosses half the total): robust to thin fog in
+            # front of the surface, which biases the expected depth towards the camera
+            cum = o["weights"].cumsum(-1)
+            k = (cum < 0.5 * o["opacity"][:, None]).sum(-1).clamp_max(cum.shape[1] - 1)
+            o["depth"] = o["t"].gather(1, k[:, None])[:, 0]
+            outs.append({"opacity": o["opacity"], "depth": o["depth"]})
+    acc = torch.cat([o["opacity"] for o in outs])
+    depth = torch.cat([o["depth"] for o in outs])
+    ok = acc >= rc.snap_min_opacity
+    share = float(ok.float().mean())
+    if not ok.any():
+        return xd, normals, share
+    xs = cam + depth[:, None] * dirs
+    pick = _refill(torch.arange(len(xd), device=dev), ok, g)
+    xd, cam, dirs = xs[pick], cam[pick], dirs[pick]
+    # the gradient is measured a little in front of the surface, on the rising flank of the density
+    normals = _normals(model, xd - rc.normal_offset_voxels * model.voxel_m * dirs, rc, g)
+    flip = ((cam - xd) * normals).sum(-1, keepdim=True) < 0
+    return xd, torch.where(flip, -normals, normals), share
+
+
+def _refill(values: torch.Tensor, ok: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """``values`` with the entries where ``ok`` is False replaced by seeded copies of good ones."""
+    good = ok.nonzero().view(-1).cpu()
+    refill = good[torch.randint(0, len(good), (int((~ok).sum()),), generator=g)]
+    values = values.clone()
+    values[~ok] = values[refill.to(values.device)]
+    return values
+
+
+SNAP_MODES = {"normal": _snap_along_normal, "view": _snap_from_viewpoints}
+
+
+def build_ray_cache(
+    model: TensoRF, rc: RayCacheConfig, *, progress: bool = True, viewpoints: np.ndarray | None = None
+) -> RayCache:
+    """Sample G surface points by the thresholded random walk, then 27 isocell rays each (deterministic).
+
+    ``viewpoints`` (M, 3) ENU metres: the training camera centres, for the ``view`` snap mode; without them
+    the ``normal`` snap is used (recorded in ``params["snap_mode"]``).
+    """
     from tqdm import tqdm
 
     model.eval()
@@ -153,22 +225,12 @@ def build_ray_cache(model: TensoRF, rc: RayCacheConfig, *, progress: bool = True
 
     xd = x.to(dev)
     normals = _normals(model, xd, rc, g)
-    snapped_share = None
+    snapped_share, mode = None, None
     if rc.snap_to_surface:
-        # march from just outside the point back along -n; the expected termination is the visible surface
-        lift = 0.05 * largest
-        out = _march(model, xd + lift * normals, -normals, 2 * lift, 64)
-        ok = out["opacity"] >= rc.snap_min_opacity
-        depth = out["depth"] / out["opacity"].clamp_min(1e-6)
-        xs = xd + lift * normals - depth[:, None] * normals
-        snapped_share = float(ok.float().mean())
-        if ok.any():
-            good = ok.nonzero().view(-1).cpu()
-            refill = good[torch.randint(0, len(good), (int((~ok).sum()),), generator=g)]
-            xs = xs.clone()
-            xs[~ok] = xs[refill.to(dev)]
-            xd = xs
-            normals = _normals(model, xd, rc, g)
+        if rc.snap_mode not in SNAP_MODES:
+            raise ValueError(f"unknown ray_cache.snap_mode {rc.snap_mode!r}; known: {', '.join(SNAP_MODES)}")
+        mode = rc.snap_mode if viewpoints is not None and len(viewpoints) else "normal"
+        xd, normals, snapped_share = SNAP_MODES[mode](model, xd, normals, rc, g, viewpoints)
 
     pattern = isocell_directions()
     n_np = normals.detach().cpu().numpy().astype(np.float64)
@@ -190,6 +252,7 @@ def build_ray_cache(model: TensoRF, rc: RayCacheConfig, *, progress: bool = True
         "tau_per_epoch": taus,
         "acceptance_per_epoch": acceptance,
         "snapped_share": snapped_share,
+        "snap_mode": mode,
         "segment_m": seg,
         "opacity": "one render step: 1 - exp(-sigma * step * distance_scale)",
     }

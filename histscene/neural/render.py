@@ -89,7 +89,9 @@ def build_neural_scene(
         cached = load_ray_cache(layout).params
         cache_ok = cached.get("checkpoint") == meta and cached.get("config") == dataclasses.asdict(cfg.ray_cache)
     if not cache_ok:
-        cache = build_ray_cache(model, cfg.ray_cache, progress=progress)
+        from histscene.neural.data import camera_centres
+
+        cache = build_ray_cache(model, cfg.ray_cache, progress=progress, viewpoints=camera_centres(layout))
         cache.params["checkpoint"] = meta
         save_ray_cache(layout.ray_cache, cache)
     summary = {

@@ -139,6 +139,7 @@ def _optimiser(model: TensoRF, cfg: TensorfConfig, lr_scale: float) -> torch.opt
         [
             {"params": model.grid_parameters(), "lr": cfg.lr_grid * lr_scale},
             {"params": model.network_parameters(), "lr": cfg.lr_mlp * lr_scale},
+            {"params": model.background_parameters(), "lr": cfg.lr_background * lr_scale},
         ],
         betas=(0.9, 0.99),  # TensoRF
     )
@@ -239,10 +240,15 @@ def train(
                 batches.dirs[idx].to(dev),
                 image_idx=batches.image[idx].to(dev),
                 jitter=gen,
+                with_alpha=True,
             )
             mse = torch.mean((out["rgb"] - batches.rgb[idx].to(dev)) ** 2)
             l1w = cfg.l1_weight_initial if step < min(cfg.alpha_mask_steps, default=0) else cfg.l1_weight_rest
             loss = mse + l1w * model.density_l1()
+            if step >= cfg.reg_start and cfg.alpha_l1_weight:
+                loss = loss + cfg.alpha_l1_weight * model.alpha_l1(out["alpha"])
+            if step >= cfg.reg_start and cfg.alpha_entropy_weight:
+                loss = loss + cfg.alpha_entropy_weight * model.alpha_entropy(out["alpha"])
             if cfg.tv_weight_density:
                 loss = loss + cfg.tv_weight_density * model.tv_density()
             if cfg.tv_weight_app:
