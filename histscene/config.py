@@ -50,7 +50,12 @@ class ReconstructConfig:
     max_num_features: int = 4096  # SIFT features per image
     pairing: str = "auto"  # auto | exhaustive | spatial | sequential | pano (stitch-aware, histscene/build/rigs.py)
     pano_neighbours: int = 6  # pano pairing: nearest other panoramas whose frames are all paired (REGISTRATION.md)
+    match_max_ratio: float = 0.8  # SIFT ratio test of contemporary matching (COLMAP's default)
+    pano_match_max_ratio: float = 0.8  # ... with pano pairing (0.9: 10x the points, but a collapsed model)
     focal_from_panoramas: bool = True  # pano pairing: focal prior from pure-rotation homographies in a panorama
+    pano_rigs: bool = True  # pano pairing: each panorama a camera rig (one centre, rotations from headings)
+    estimate_missing_headings: bool = False  # rigs: headings of frames without one from homographies (hurt here)
+    mapper_preset: str = "auto"  # auto | default | rig (reconstruct.MAPPER_PRESETS; auto: rig when rigs are used)
     pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position); see REGISTRATION.md
     prior_sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior (street-level GPS, metres)
     prior_sigma_up_m: float = 10.0  # one-sigma vertical error: no altitude in most sources, height is assumed
@@ -75,12 +80,16 @@ class AlignConfig:
 @dataclass(kw_only=True)
 class RegisterConfig:
     preprocess: str = "clahe"  # none | clahe | gamma | gamma+clahe: tone normalisation for grey, faded scans
-    matching: str = "retrieval"  # global (one index of all observations) | retrieval (top-k frames, pairwise)
+    matching: str = "global"  # global (one index of all observations) | retrieval (top-k frames; REGISTRATION.md)
     retrieval_top_k: int = 12  # retrieval: contemporary frames matched pairwise per historic photo
     verify_max_error_px: float = 4.0  # retrieval: fundamental-matrix RANSAC threshold per pair, px
-    min_pair_inliers: int = 12  # retrieval: a frame contributes only with this many verified matches
-    propagate: bool = True  # joint registration: unregistered photos through registered historic ones
+    min_pair_inliers: int = 20  # retrieval/propagation: a pair counts only with this many verified matches
+    min_pair_inlier_ratio: float = 0.35  # ... and this share of its ratio-test matches (random: ~0.2 on real data)
+    propagate: bool = False  # joint registration through registered historic photos (off: 1 false accept on demo)
     propagation_rounds: int = 2  # a photo registered through others can anchor more in the next round
+    anchor_max_centre_std_m: float = 0.5  # propagation: anchors need a pose twice as certain as the acceptance rule
+    anchor_max_rotation_std_deg: float = 0.5  # (an imprecise pose's 8 px PnP inliers include wrong tracks)
+    min_direct_inliers_propagated: int = 12  # anchoring validated: own direct matches agreeing with the pose
     border_frac: float = 0.0  # drop features this close to the edges (× size): mounts, captions (REGISTRATION.md)
     upright: bool = False  # SIFT without orientation (archival views are upright; contemporary SIFT is not)
     domain_size_pooling: bool = False  # DSP-SIFT descriptors for the historic photos

@@ -3,8 +3,13 @@
 SIFT extraction -> pair selection -> matching with geometric verification -> incremental mapping; the largest
 model is written to ``sfm/model`` (COLMAP binary, the model's own arbitrary frame). Pair selection: exhaustive
 matching costs O(n²) and is already minutes on two cores for ~200 images with 2 k features, so ``auto`` matches
-exhaustively only up to ``exhaustive_max_images`` and otherwise pairs each image with its GPS neighbours
-(plus sequential neighbours for images without GPS).
+exhaustively only up to ``exhaustive_max_images``; frames cut from panoramas (several images per pano id or per
+identical GPS position) get stitch-aware ``pano`` pairs (``histscene/build/rigs.py``); other images are paired
+with their GPS neighbours (plus sequential neighbours for images without GPS).
+
+Options measured in docs/REGISTRATION.md: ``focal_from_panoramas`` (each frame's focal length from the
+pure-rotation homographies inside its panorama, set as a prior) and ``pose_priors`` (GPS positions as
+position priors of the incremental mapper: ``use_prior_position``).
 """
 
 from __future__ import annotations
@@ -20,6 +25,14 @@ import pandas as pd
 import pycolmap
 
 from histscene.build.ingest import read_manifest
+from histscene.build.rigs import (
+    duplicate_primary,
+    focal_from_rotation,
+    pano_groups,
+    pano_pairs,
+    write_pano_rigs,
+    yaw_from_rotation_homography,
+)
 from histscene.config import ReconstructConfig, SceneConfig
 from histscene.geometry import geodetic_to_enu
 from histscene.layout import SceneLayout, atomic_path, write_json
@@ -31,9 +44,7 @@ class ReconstructionError(RuntimeError):
     """SfM produced no usable model; the message says what was tried."""
 
 
-def extraction_options(
-    *, max_image_size: int, max_num_features: int, **sift
-) -> pycolmap.FeatureExtractionOptions:
+def extraction_options(*, max_image_size: int, max_num_features: int, **sift) -> pycolmap.FeatureExtractionOptions:
     opts = pycolmap.FeatureExtractionOptions()
     opts.max_image_size = max_image_size
     opts.sift.max_num_features = max_num_features
@@ -42,9 +53,7 @@ def extraction_options(
     return opts
 
 
-def spatial_pairs(
-    names: list[str], enu: np.ndarray, *, neighbours: int, max_distance_m: float
-) -> set[tuple[str, str]]:
+def spatial_pairs(names: list[str], enu: np.ndarray, *, neighbours: int, max_distance_m: float) -> set[tuple[str, str]]:
     """Each image with its ``neighbours`` nearest GPS neighbours within ``max_distance_m`` (ENU metres).
 
     Rows of ``enu`` that are NaN (no GPS) are paired with every other image.
@@ -84,29 +93,45 @@ def choose_pairs(manifest: pd.DataFrame, names: list[str], cfg: ReconstructConfi
     """(method used, set of image-name pairs)."""
     method = cfg.pairing
     has_gps = manifest["lat"].notna() & manifest["lon"].notna()
+    groups = pano_groups(manifest)
+    panoramic = len(set(groups.values())) < 0.75 * len(groups)  # several frames per pano / GPS position
     if method == "auto":
         if len(names) <= cfg.exhaustive_max_images:
             method = "exhaustive"
         elif has_gps.mean() >= 0.5:
-            method = "spatial"
+            method = "pano" if panoramic else "spatial"
         else:
             method = "sequential"
-    if method == "exhaustive":
-        return method, exhaustive_pairs(names)
-    if method == "spatial":
-        enu = np.full((len(names), 3), np.nan)
-        ok = has_gps.to_numpy()
-        enu[ok] = geodetic_to_enu(
-            manifest["lat"][ok], manifest["lon"][ok], np.zeros(ok.sum()) + origin[2], origin
-        )
-        return method, spatial_pairs(
-            names, enu, neighbours=cfg.spatial_neighbours, max_distance_m=cfg.spatial_max_distance_m
-        )
-    if method == "sequential":
-        return method, sequential_pairs(names, cfg.spatial_neighbours)
-    raise ValueError(
-        f"build.reconstruct.pairing {cfg.pairing!r} must be auto, exhaustive, spatial or sequential"
+    enu = np.full((len(names), 3), np.nan)
+    ok = has_gps.to_numpy()
+    enu[ok] = geodetic_to_enu(manifest["lat"][ok], manifest["lon"][ok], np.zeros(ok.sum()) + origin[2], origin)
+    if method not in PAIRINGS:
+        raise ValueError(f"build.reconstruct.pairing {cfg.pairing!r} must be auto or one of {sorted(PAIRINGS)}")
+    return method, PAIRINGS[method](manifest, names, enu, groups, cfg)
+
+
+def _pano(manifest, names, enu, groups, cfg) -> set:
+    centres: dict[str, list] = {}
+    for name, xyz in zip(names, enu, strict=True):
+        centres.setdefault(groups[name], []).append(xyz)
+    mean = {g: np.mean(v, axis=0) for g, v in centres.items()}
+    return pano_pairs(
+        groups,
+        mean,
+        duplicate_primary(manifest),
+        neighbours=cfg.pano_neighbours,
+        max_distance_m=cfg.spatial_max_distance_m,
     )
+
+
+PAIRINGS = {
+    "exhaustive": lambda manifest, names, enu, groups, cfg: exhaustive_pairs(names),
+    "spatial": lambda manifest, names, enu, groups, cfg: spatial_pairs(
+        names, enu, neighbours=cfg.spatial_neighbours, max_distance_m=cfg.spatial_max_distance_m
+    ),
+    "sequential": lambda manifest, names, enu, groups, cfg: sequential_pairs(names, cfg.spatial_neighbours),
+    "pano": _pano,
+}
 
 
 def _set_focal_priors(database: Path, manifest: pd.DataFrame) -> int:
@@ -132,6 +157,152 @@ def _set_focal_priors(database: Path, manifest: pd.DataFrame) -> int:
     return n
 
 
+def _panorama_focal_priors(database: Path, manifest: pd.DataFrame) -> dict:
+    """Self-calibrate each panorama's focal length from its pure-rotation pairs and set it as the prior.
+
+    Uses the verified homographies of pairs whose two frames belong to one panorama group (rigs.py). A
+    group without a usable pair takes the median over all groups. Returns diagnostics (px).
+    """
+    groups = pano_groups(manifest)
+    dups = duplicate_primary(manifest)
+    db = pycolmap.Database.open(database)
+    try:
+        images = {im.image_id: im for im in db.read_all_images()}
+        per_group: dict[str, list[float]] = {}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, geom in zip(pair_ids, geoms, strict=True):
+            i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+            a, b = images[i1].name, images[i2].name
+            if a in dups or b in dups or groups.get(a) != groups.get(b) or len(geom.inlier_matches) < 30:
+                continue
+            h = np.asarray(geom.H, float)
+            if not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-12:
+                continue
+            cam = db.read_camera(images[i1].camera_id)
+            f = focal_from_rotation(h, cam.width, cam.height)
+            if np.isfinite(f):
+                per_group.setdefault(groups[a], []).append(f)
+        if not per_group:
+            return {"groups_calibrated": 0}
+        overall = float(np.median(np.concatenate([np.asarray(v) for v in per_group.values()])))
+        n = 0
+        for image in images.values():
+            g = groups.get(image.name)
+            if g is None:
+                continue
+            f = float(np.median(per_group[g])) if g in per_group else overall
+            cam = db.read_camera(image.camera_id)
+            params = np.array(cam.params)
+            for i in cam.focal_length_idxs():
+                params[i] = f
+            cam.params = params
+            cam.has_prior_focal_length = True
+            db.update_camera(cam)
+            n += 1
+    finally:
+        db.close()
+    return {"groups_calibrated": len(per_group), "images_with_prior": n, "median_focal_px": overall}
+
+
+def missing_headings(database: Path, manifest: pd.DataFrame) -> dict[str, float]:
+    """Headings (degrees) of frames without one, from their pure-rotation pairs with frames of known heading.
+
+    For each such frame: the circular median over its verified same-panorama pairs of (known heading + yaw
+    change from the pair's homography, at the cameras' focal priors).
+    """
+    groups = pano_groups(manifest)
+    known = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
+    unknown = {p for p in manifest["path"] if p not in known}
+    if not unknown:
+        return {}
+    db = pycolmap.Database.open(database)
+    votes: dict[str, list[float]] = {}
+    try:
+        images = {im.image_id: im for im in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, geom in zip(pair_ids, geoms, strict=True):
+            i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+            a, b = images[i1].name, images[i2].name
+            if groups.get(a) != groups.get(b) or len(geom.inlier_matches) < 30 or ((a in unknown) == (b in unknown)):
+                continue
+            cam = db.read_camera(images[i1].camera_id)
+            yaw = yaw_from_rotation_homography(
+                np.asarray(geom.H, float), float(cam.focal_length), cam.width, cam.height
+            )
+            if not np.isfinite(yaw):
+                continue
+            if a in unknown:
+                votes.setdefault(a, []).append(known[b] - yaw)
+            else:
+                votes.setdefault(b, []).append(known[a] + yaw)
+    finally:
+        db.close()
+    out = {}
+    for path, v in votes.items():
+        ang = np.radians(v)
+        resultant = np.hypot(np.sin(ang).mean(), np.cos(ang).mean())
+        if len(v) < 2 or resultant < 0.995:  # pairs disagree by more than ~6°: leave the frame out of the rig
+            continue
+        mean = np.arctan2(np.sin(ang).mean(), np.cos(ang).mean())
+        out[path] = float(np.degrees(mean) % 360)
+    for dup, primary in duplicate_primary(manifest).items():
+        if dup in unknown and primary in out:
+            out[dup] = out[primary]
+    return out
+
+
+def _write_position_priors(database: Path, manifest: pd.DataFrame, origin, cfg: ReconstructConfig) -> int:
+    """GPS positions (ENU metres, height = origin + ``prior_height_m``) as the mapper's position priors."""
+    rows = manifest.set_index("path")
+    cov = np.diag([cfg.prior_sigma_m**2, cfg.prior_sigma_m**2, cfg.prior_sigma_up_m**2])
+    n = 0
+    db = pycolmap.Database.open(database)
+    try:
+        for image in db.read_all_images():
+            if image.name not in rows.index:
+                continue
+            r = rows.loc[image.name]
+            if not (np.isfinite(r["lat"]) and np.isfinite(r["lon"])):
+                continue
+            xyz = geodetic_to_enu(r["lat"], r["lon"], origin[2] + cfg.prior_height_m, origin)
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            prior.position = np.asarray(xyz, float).reshape(3, 1)
+            prior.position_covariance = cov
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            db.write_pose_prior(prior)
+            n += 1
+    finally:
+        db.close()
+    return n
+
+
+# Incremental-mapper thresholds. "default": COLMAP's. "rig": for panorama rigs, whose frame poses rest on the
+# correspondences of all their sensors together, so a frame is well determined with fewer inliers per image
+# and a smaller initial triangulation angle (measured on montbenon-dev: docs/REGISTRATION.md).
+MAPPER_PRESETS: dict[str, dict] = {
+    "default": {},
+    "rig": {
+        "min_num_matches": 12,
+        "mapper.init_min_num_inliers": 40,
+        "mapper.abs_pose_min_num_inliers": 15,
+        "mapper.init_min_tri_angle": 4.0,
+        "mapper.abs_pose_min_inlier_ratio": 0.1,
+    },
+}
+
+
+def apply_mapper_preset(opts: pycolmap.IncrementalPipelineOptions, preset: str) -> None:
+    if preset not in MAPPER_PRESETS:
+        raise ValueError(f"build.reconstruct.mapper_preset {preset!r} must be auto or one of {sorted(MAPPER_PRESETS)}")
+    for key, value in MAPPER_PRESETS[preset].items():
+        target = opts
+        *path, leaf = key.split(".")
+        for part in path:
+            target = getattr(target, part)
+        setattr(target, leaf, value)
+
+
 def mapping_options(seed: int, num_threads: int) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = seed
@@ -153,9 +324,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     manifest = read_manifest(layout, "contemporary")
     names = manifest["path"].tolist()
     if len(names) < 2:
-        raise ReconstructionError(
-            f"scene {scene.name}: {len(names)} contemporary image(s); SfM needs at least 2"
-        )
+        raise ReconstructionError(f"scene {scene.name}: {len(names)} contemporary image(s); SfM needs at least 2")
     layout.sfm_dir.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
     pycolmap.set_random_seed(cfg.seed)
@@ -166,9 +335,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     t0 = time.perf_counter()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
-    log.info(
-        f"reconstruct: SIFT on {len(names)} images (≤ {cfg.max_num_features} features, ≤ {cfg.max_image_size} px)"
-    )
+    log.info(f"reconstruct: SIFT on {len(names)} images (≤ {cfg.max_num_features} features, ≤ {cfg.max_image_size} px)")
     with tempfile.TemporaryDirectory(dir=layout.sfm_dir) as tmp:
         tmp_db = Path(tmp) / "database.db"
         pycolmap.extract_features(
@@ -182,28 +349,44 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             ),
         )
         n_focal = _set_focal_priors(tmp_db, manifest)
+        origin = (scene.origin.lat, scene.origin.lon, scene.origin.alt)
+        n_priors = _write_position_priors(tmp_db, manifest, origin, cfg) if cfg.pose_priors else 0
         times["extract_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        origin = (scene.origin.lat, scene.origin.lon, scene.origin.alt)
         method, pairs = choose_pairs(manifest, names, cfg, origin)
         with atomic_path(layout.pairs) as p:
             p.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
         log.info(f"reconstruct: matching {len(pairs)} pairs ({method})")
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = cfg.num_threads
+        matching.sift.max_ratio = cfg.pano_match_max_ratio if method == "pano" else cfg.match_max_ratio
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(layout.pairs)
         pycolmap.match_image_pairs(tmp_db, matching_options=matching, pairing_options=pairing)
         times["match_s"] = time.perf_counter() - t0
+        pano_focal = {}
+        if cfg.focal_from_panoramas and method == "pano":
+            pano_focal = _panorama_focal_priors(tmp_db, manifest)
+            log.info(f"reconstruct: focal self-calibration from panoramas: {pano_focal}")
+        rigs = {}
+        if cfg.pano_rigs and method == "pano":
+            headings = missing_headings(tmp_db, manifest) if cfg.estimate_missing_headings else {}
+            rigs = write_pano_rigs(tmp_db, manifest, headings)
+            rigs["headings_from_homographies"] = len(headings)
+            log.info(f"reconstruct: panoramas as camera rigs: {rigs}")
 
         t0 = time.perf_counter()
         log.info("reconstruct: incremental mapping")
         out = Path(tmp) / "models"
         out.mkdir()
-        models = pycolmap.incremental_mapping(
-            tmp_db, layout.dir, out, options=mapping_options(cfg.seed, cfg.num_threads)
-        )
+        options = mapping_options(cfg.seed, cfg.num_threads)
+        preset = cfg.mapper_preset if cfg.mapper_preset != "auto" else ("rig" if rigs.get("rigs") else "default")
+        apply_mapper_preset(options, preset)
+        if n_priors >= 3:
+            options.use_prior_position = True
+            options.use_robust_loss_on_prior_position = True  # GPS outliers must not bend the model
+        models = pycolmap.incremental_mapping(tmp_db, layout.dir, out, options=options)
         times["map_s"] = time.perf_counter() - t0
         model = largest_model(models)
         if model is None or model.num_reg_images() < 2:
@@ -232,7 +415,12 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "mean_track_length": model.compute_mean_track_length(),
         "pairing": method,
         "pairs": len(pairs),
+        "match_max_ratio": cfg.pano_match_max_ratio if method == "pano" else cfg.match_max_ratio,
         "images_with_focal_prior": n_focal,
+        "panorama_focal": pano_focal,
+        "images_with_position_prior": n_priors,
+        "rigs": rigs,
+        "mapper_preset": preset,
         "seconds": {k: round(v, 2) for k, v in times.items()},
     }
     write_json(layout.reconstruct_report, summary)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -34,7 +34,7 @@ from histscene.build.reconstruct import load_model
 from histscene.build.refine import refine_pose_intrinsics
 from histscene.config import RegisterConfig, SceneConfig
 from histscene.geometry import Pose
-from histscene.layout import SceneLayout, read_json, write_json, write_parquet
+from histscene.layout import SceneLayout, atomic_path, read_json, write_json, write_parquet
 
 log = logging.getLogger("histscene.register")
 
@@ -48,14 +48,40 @@ def preprocess(grey: np.ndarray, cfg: RegisterConfig) -> np.ndarray:
     """Contrast normalisation of a greyscale uint8 image (H, W) as configured."""
     if cfg.preprocess == "none" or cfg.naive:
         return grey
-    if cfg.preprocess == "clahe":
-        tiles = max(2, int(round(max(grey.shape) / 128)))
-        return cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(tiles, tiles)).apply(grey)
-    raise ValueError(f"build.register.preprocess {cfg.preprocess!r} must be none or clahe")
+    if cfg.preprocess not in PREPROCESS:
+        raise ValueError(f"build.register.preprocess {cfg.preprocess!r} must be one of {sorted(PREPROCESS)}")
+    return PREPROCESS[cfg.preprocess](grey, cfg)
 
 
-def extract_sift(grey: np.ndarray, *, max_image_size: int, max_num_features: int) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoints (N, 2) in full-resolution pixel coordinates and uint8 RootSIFT descriptors (N, 128)."""
+def _clahe(grey: np.ndarray, cfg: RegisterConfig) -> np.ndarray:
+    tiles = max(2, int(round(max(grey.shape) / 128)))
+    return cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(tiles, tiles)).apply(grey)
+
+
+def _gamma(grey: np.ndarray, cfg: RegisterConfig) -> np.ndarray:
+    """Gamma that maps the image's median grey to mid-grey (faded prints are light, sepia ones dark)."""
+    med = max(float(np.median(grey)), 1.0) / 255.0
+    g = np.log(0.5) / np.log(med) if 0 < med < 1 else 1.0
+    lut = np.clip(255.0 * (np.arange(256) / 255.0) ** g, 0, 255).astype(np.uint8)
+    return cv2.LUT(grey, lut)
+
+
+PREPROCESS = {
+    "none": lambda grey, cfg: grey,
+    "clahe": _clahe,
+    "gamma": _gamma,
+    "gamma+clahe": lambda grey, cfg: _clahe(_gamma(grey, cfg), cfg),
+}
+
+
+def extract_sift(
+    grey: np.ndarray, *, max_image_size: int, max_num_features: int, border_frac: float = 0.0, **sift
+) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints (N, 2) in full-resolution pixel coordinates and uint8 RootSIFT descriptors (N, 128).
+
+    ``border_frac``: features within this fraction of the image size from any edge are dropped (mounts,
+    borders and captions of archival prints); ``sift``: extra ``pycolmap.SiftExtractionOptions`` fields.
+    """
     h, w = grey.shape
     scale = 1.0
     if max(h, w) > max_image_size:
@@ -63,11 +89,82 @@ def extract_sift(grey: np.ndarray, *, max_image_size: int, max_num_features: int
         grey = cv2.resize(grey, (round(w / scale), round(h / scale)), interpolation=cv2.INTER_AREA)
     opts = pycolmap.FeatureExtractionOptions()
     opts.sift.max_num_features = max_num_features
+    for k, v in sift.items():
+        setattr(opts.sift, k, v)
     opts.num_threads = 1
     extractor = pycolmap.FeatureExtractor.create(opts)
     kp, desc = extractor.extract_from_uint8_array(np.ascontiguousarray(grey))
     kp = pycolmap.keypoints_to_matrix(kp)[:, :2].astype(np.float64) * scale
-    return kp, np.asarray(desc.data, np.uint8)
+    desc = np.asarray(desc.data, np.uint8)
+    if border_frac > 0 and len(kp):
+        bx, by = border_frac * w, border_frac * h
+        keep = (kp[:, 0] >= bx) & (kp[:, 0] < w - bx) & (kp[:, 1] >= by) & (kp[:, 1] < h - by)
+        kp, desc = kp[keep], desc[keep]
+    return kp, desc
+
+
+def mutual_ratio_matches(desc1: np.ndarray, desc2: np.ndarray, ratio: float, block: int = 2048) -> np.ndarray:
+    """Mutual nearest neighbours (L2) that pass Lowe's ratio test, exact, by blocked matrix products.
+
+    desc1 (N, 128), desc2 (M, 128) uint8 or float. Returns (K, 2) index pairs into desc1 and desc2.
+    """
+    if len(desc1) == 0 or len(desc2) < 2:
+        return np.zeros((0, 2), int)
+    a = desc1.astype(np.float32)
+    b = desc2.astype(np.float32)
+    b2 = (b**2).sum(1)
+    best = np.empty(len(a), np.int64)
+    best_d = np.empty(len(a), np.float32)
+    second_d = np.empty(len(a), np.float32)
+    col_best_d = np.full(len(b), np.inf, np.float32)
+    col_best = np.full(len(b), -1, np.int64)
+    for start in range(0, len(a), block):
+        blk = a[start : start + block]
+        d = np.maximum((blk**2).sum(1)[:, None] + b2[None] - 2.0 * blk @ b.T, 0.0)
+        two = np.argpartition(d, 1, axis=1)[:, :2]
+        d2 = np.take_along_axis(d, two, axis=1)
+        swap = d2[:, 1] < d2[:, 0]
+        two[swap] = two[swap][:, ::-1]
+        d2[swap] = d2[swap][:, ::-1]
+        best[start : start + len(blk)] = two[:, 0]
+        best_d[start : start + len(blk)] = d2[:, 0]
+        second_d[start : start + len(blk)] = d2[:, 1]
+        col = d.argmin(axis=0)
+        col_d = d[col, np.arange(len(b))]
+        better = col_d < col_best_d
+        col_best_d[better] = col_d[better]
+        col_best[better] = col[better] + start
+    idx = np.arange(len(a))
+    ok = (np.sqrt(best_d) <= ratio * np.sqrt(second_d)) & (col_best[best] == idx)
+    return np.c_[idx[ok], best[ok]]
+
+
+def verified_matches(
+    kp1: np.ndarray, desc1: np.ndarray, kp2: np.ndarray, desc2: np.ndarray, cfg: RegisterConfig
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Mutual nearest neighbours with a relaxed ratio test, then fundamental-matrix RANSAC.
+
+    kp1 (N, 2), desc1 (N, 128); kp2 (M, 2), desc2 (M, 128). Returns the verified feature indices into image 1
+    (K,) and image 2 (K,) — empty unless at least ``cfg.min_pair_inliers`` and ``cfg.min_pair_inlier_ratio`` of
+    the ratio-test matches survive — and the number of matches after the ratio test.
+    """
+    empty = np.zeros(0, int)
+    m = mutual_ratio_matches(desc1, desc2, cfg.ratio_test)
+    n_ratio = len(m)
+    if n_ratio < max(cfg.min_pair_inliers, 8):
+        return empty, empty, n_ratio
+    _, mask = cv2.findFundamentalMat(
+        kp1[m[:, 0]].astype(np.float32), kp2[m[:, 1]].astype(np.float32), cv2.USAC_MAGSAC,
+        cfg.verify_max_error_px, 0.9999, 10000,
+    )  # fmt: skip
+    if mask is None:
+        return empty, empty, n_ratio
+    ok = mask.ravel().astype(bool)
+    # the epipolar constraint is one-dimensional: among ~100 random matches a best-of-RANSAC F finds 15-20
+    # "inliers" by chance, so a pair needs both a count and a share of them
+    if ok.sum() < cfg.min_pair_inliers or ok.mean() < cfg.min_pair_inlier_ratio:
+        return empty, empty, n_ratio
+    return m[ok, 0], m[ok, 1], n_ratio
 
 
 # --------------------------------------------------------------------------- the 3-D descriptor index
@@ -82,11 +179,14 @@ class PointIndex:
     image_ids: np.ndarray  # (M,) int64 contemporary image of each descriptor
     xyz: dict[int, np.ndarray]  # point3D id -> (3,) position in the model's (ENU) frame
     matcher: cv2.FlannBasedMatcher
+    # per contemporary image: (keypoints (N, 2) px, uint8 descriptors (N, 128), point3D id per keypoint or -1)
+    frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @classmethod
     def build(cls, model: pycolmap.Reconstruction, database_path) -> PointIndex:
         db = pycolmap.Database.open(database_path)
         descs, pids, iids = [], [], []
+        frames = {}
         try:
             for image_id, image in model.images.items():
                 if not image.has_pose:
@@ -95,6 +195,10 @@ class PointIndex:
                 idx = np.array(image.get_observation_point2D_idxs(), dtype=np.int64)
                 if len(idx) == 0:
                     continue
+                kp = np.asarray(db.read_keypoints(image_id), float)[:, :2]
+                per_kp = np.full(len(kp), -1, dtype=np.int64)
+                per_kp[idx] = [image.points2D[i].point3D_id for i in idx]
+                frames[image_id] = (kp, d, per_kp)
                 descs.append(d[idx])
                 pids.append(np.array([image.points2D[i].point3D_id for i in idx], dtype=np.int64))
                 iids.append(np.full(len(idx), image_id, dtype=np.int64))
@@ -103,11 +207,57 @@ class PointIndex:
         if not descs:
             raise ValueError("the model has no observed 3-D points to register against")
         descriptors = np.concatenate(descs).astype(np.float32)
+        cv2.setRNGSeed(0)  # FLANN's randomised kd-trees: the same index (and matches) on every run
         matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 96})
         matcher.add([descriptors])
         matcher.train()
         xyz = {pid: np.asarray(p.xyz, float) for pid, p in model.points3D.items()}
-        return cls(descriptors, np.concatenate(pids), np.concatenate(iids), xyz, matcher)
+        return cls(descriptors, np.concatenate(pids), np.concatenate(iids), xyz, matcher, frames)
+
+    def retrieve(self, desc: np.ndarray, *, top_k: int, ratio: float = 0.9, k: int = 8) -> list[int]:
+        """The ``top_k`` contemporary images that receive most ratio-test votes from the query descriptors."""
+        if len(desc) == 0:
+            return []
+        votes: dict[int, int] = {}
+        for neigh in self.matcher.knnMatch(desc.astype(np.float32), k=k):
+            if not neigh:
+                continue
+            pid = self.point_ids[neigh[0].trainIdx]
+            second = next((m.distance for m in neigh[1:] if self.point_ids[m.trainIdx] != pid), None)
+            if second is not None and neigh[0].distance > ratio * second:
+                continue
+            img = int(self.image_ids[neigh[0].trainIdx])
+            votes[img] = votes.get(img, 0) + 1
+        return [i for i, _ in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0]))[:top_k]]
+
+    def match_frames(
+        self, kp: np.ndarray, desc: np.ndarray, image_ids: list[int], cfg: RegisterConfig
+    ) -> tuple[np.ndarray, np.ndarray, dict]:
+        """2-D -> 3-D matches through pairwise matching with each of ``image_ids``.
+
+        Per frame: mutual nearest neighbours with a relaxed ratio test against the frame's features that lie
+        on model tracks, then a fundamental-matrix RANSAC (strict geometric verification); each verified
+        match gives a (query feature, point3D) pair. Returns (query indices (K,), point3D ids (K,),
+        stats) with unique pairs.
+        """
+        pairs: set[tuple[int, int]] = set()
+        stats = {"frames": len(image_ids), "frames_verified": 0, "raw": 0, "after_ratio": 0, "verified": 0}
+        for image_id in image_ids:
+            fkp, fdesc, fpid = self.frames[image_id]
+            on_track = np.flatnonzero(fpid >= 0)  # only features on model tracks can give 2-D/3-D pairs
+            qi, fi, n_ratio = verified_matches(kp, desc, fkp[on_track], fdesc[on_track], cfg)
+            stats["after_ratio"] += n_ratio
+            if len(qi) == 0:
+                continue
+            stats["frames_verified"] += 1
+            stats["verified"] += len(qi)
+            for a, b in zip(qi, fpid[on_track][fi], strict=True):
+                pairs.add((int(a), int(b)))
+        stats["raw"] = len(desc)
+        if not pairs:
+            return np.zeros(0, int), np.zeros(0, int), stats
+        arr = np.array(sorted(pairs))
+        return arr[:, 0], arr[:, 1], stats
 
     def match(self, desc: np.ndarray, *, ratio: float, k: int = 8) -> tuple[np.ndarray, np.ndarray, dict]:
         """2-D -> 3-D matches: (query feature indices (K,), point3D ids (K,), stats).
@@ -179,21 +329,75 @@ def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: flo
     return reasons
 
 
-def register_image(grey: np.ndarray, index: PointIndex, cfg: RegisterConfig, *, metric: bool, ground_z: float) -> dict:
-    """Register one historic image; returns the per-image record (status, pose, intrinsics, counts)."""
+def register_image(
+    grey: np.ndarray,
+    index: PointIndex,
+    cfg: RegisterConfig,
+    *,
+    metric: bool,
+    ground_z: float,
+    keep: dict | None = None,
+) -> dict:
+    """Register one historic image; returns the per-image record (status, pose, intrinsics, counts).
+
+    ``keep``: filled with the photo's features (``kp`` (N, 2), ``desc`` (N, 128)) and, when a pose was found,
+    its PnP inlier correspondences (``inlier_q`` feature indices, ``inlier_pid`` point3D ids), for
+    :func:`propagate`.
+    """
     h, w = grey.shape
     max_size = 1024 if cfg.naive else cfg.max_image_size
     n_feat = 4096 if cfg.naive else cfg.max_num_features
     ratio = 0.8 if cfg.naive else cfg.ratio_test
     rec: dict = {"width": w, "height": h, "status": "failed"}
-    kp, desc = extract_sift(preprocess(grey, cfg), max_image_size=max_size, max_num_features=n_feat)
+    sift_keys = ("upright", "domain_size_pooling", "estimate_affine_shape")
+    sift = {} if cfg.naive else {k: getattr(cfg, k) for k in sift_keys}
+    kp, desc = extract_sift(
+        preprocess(grey, cfg),
+        max_image_size=max_size,
+        max_num_features=n_feat,
+        border_frac=0.0 if cfg.naive else cfg.border_frac,
+        **sift,
+    )
     rec["num_features"] = len(kp)
+    if keep is not None:
+        keep.update(kp=kp, desc=desc)
     if len(kp) == 0:
         rec["failure_reason"] = "no SIFT features (blank or featureless image)"
         return rec
-    q, pids, stats = index.match(desc, ratio=ratio)
+    if cfg.matching == "retrieval" and not cfg.naive:
+        frames = index.retrieve(desc, top_k=cfg.retrieval_top_k)
+        q, pids, stats = index.match_frames(kp, desc, frames, cfg)
+        rec["retrieved_frames"] = len(frames)
+        rec["verified_frames"] = stats["frames_verified"]
+    elif cfg.matching in ("global", "retrieval"):
+        q, pids, stats = index.match(desc, ratio=ratio)
+    else:
+        raise ValueError(f"build.register.matching {cfg.matching!r} must be global or retrieval")
     rec["num_matches"] = stats["after_ratio"]
+    return solve_pose(rec, kp, q, pids, index, cfg, metric=metric, ground_z=ground_z, keep=keep)
+
+
+def solve_pose(
+    rec: dict,
+    kp: np.ndarray,
+    q: np.ndarray,
+    pids: np.ndarray,
+    index: PointIndex,
+    cfg: RegisterConfig,
+    *,
+    metric: bool,
+    ground_z: float,
+    keep: dict | None = None,
+) -> dict:
+    """PnP-RANSAC with unknown focal, refinement of (pose, f, cx, cy), and the acceptance rule.
+
+    kp (N, 2) px; q (K,) feature indices and pids (K,) point3D ids of the 2-D/3-D correspondences; ``rec``
+    (with ``width``, ``height``) is updated and returned.
+    """
+    w, h = rec["width"], rec["height"]
     rec["num_correspondences"] = len(q)
+    if keep is not None:
+        keep.update(q=np.asarray(q), pid=np.asarray(pids))
     if len(q) < 6:
         rec["failure_reason"] = f"only {len(q)} 2D-3D correspondences (need ≥ 6 for PnP)"
         return rec
@@ -213,6 +417,8 @@ def register_image(grey: np.ndarray, index: PointIndex, cfg: RegisterConfig, *, 
         rec["failure_reason"] = f"PnP-RANSAC found no pose from {len(q)} correspondences"
         return rec
     mask = np.asarray(out["inlier_mask"], bool)
+    if keep is not None:
+        keep.update(inlier_q=np.asarray(q)[mask], inlier_pid=np.asarray(pids)[mask])
     pose = Pose(np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation))
     focal, cx, cy = float(camera.focal_length), w / 2.0, h / 2.0
     centre_std = rot_std = float("nan")
@@ -247,6 +453,100 @@ def register_image(grey: np.ndarray, index: PointIndex, cfg: RegisterConfig, *, 
     else:
         rec["status"] = "registered"
     return rec
+
+
+def propagate(
+    keeps: dict[str, dict],
+    records: dict[str, dict],
+    index: PointIndex,
+    cfg: RegisterConfig,
+    *,
+    metric: bool,
+    ground_z: float,
+) -> int:
+    """Joint registration: photos not registered directly, through historic photos that are.
+
+    Archival photos match each other far better than today's frames. For each unregistered photo with
+    features in ``keeps`` (from :func:`register_image`), its verified pairwise matches with every registered
+    photo carry that photo's PnP inlier tracks (feature -> point3D) over; together with its own direct
+    correspondences they go through the same PnP, refinement and acceptance rule. Repeats for
+    ``cfg.propagation_rounds`` rounds (a photo registered in one round can anchor others in the next).
+    Updates ``records`` and ``keeps`` in place; returns the number of photos newly registered. The record's
+    ``provenance`` says ``reached: through historic`` and lists the photos ``via`` which its tracks came.
+    """
+    added = 0
+    for round_no in range(1, cfg.propagation_rounds + 1):
+        sources = {
+            i: k
+            for i, k in keeps.items()
+            if records[i]["status"] == "registered"
+            and "inlier_q" in k
+            and records[i].get("centre_std_m", 0.0) <= cfg.anchor_max_centre_std_m
+            and records[i].get("rotation_std_deg", 0.0) <= cfg.anchor_max_rotation_std_deg
+        }  # only well-determined poses anchor others: an imprecise pose's inliers hold wrong tracks
+        targets = [i for i, k in keeps.items() if records[i]["status"] != "registered" and len(k.get("kp", ()))]
+        if not sources or not targets:
+            break
+        new = 0
+        for target in tqdm(targets, desc=f"propagate round {round_no}", unit="img", disable=None):
+            t = keeps[target]
+            pairs = set(zip(t.get("q", []), t.get("pid", []), strict=True))
+            n_direct = len(pairs)
+            via = {}
+            for source, src in sources.items():
+                # only the source's inlier features carry tracks: match against those
+                s_kp, s_desc = src["kp"][src["inlier_q"]], src["desc"][src["inlier_q"]]
+                ti, si, _ = verified_matches(t["kp"], t["desc"], s_kp, s_desc, cfg)
+                carried = [(int(a), int(src["inlier_pid"][b])) for a, b in zip(ti, si, strict=True)]
+                if len(carried) >= cfg.min_pair_inliers:
+                    via[source] = len(carried)
+                    pairs.update(carried)
+            if not via:
+                continue
+            arr = np.array(sorted(pairs))
+            rec = {
+                k: records[target][k]
+                for k in ("width", "height", "num_features", "num_matches")
+                if k in records[target]
+            }
+            rec["status"] = "failed"
+            probe: dict = {}
+            rec = solve_pose(
+                rec, t["kp"], arr[:, 0], arr[:, 1], index, cfg, metric=metric, ground_z=ground_z, keep=probe
+            )
+            rec["direct_correspondences"] = n_direct
+            rec["via"] = via
+            if rec["status"] == "registered":
+                # anchoring validated: the photo's own matches to the contemporary model must agree
+                support = _direct_support(rec, t, index, cfg)
+                rec["direct_inliers"] = support
+                if support < cfg.min_direct_inliers_propagated:
+                    rec["status"] = "refused"
+                    rec["failure_reason"] = (
+                        f"refused: only {support} of its direct 2D-3D matches agree with the pose reached through "
+                        f"historic photos (need ≥ {cfg.min_direct_inliers_propagated})"
+                    )
+            if rec["status"] == "registered":
+                t.update(probe)
+                records[target] = rec
+                new += 1
+            elif "propagation_failure" not in records[target]:
+                records[target]["propagation_failure"] = rec.get("failure_reason")
+        added += new
+        if new == 0:
+            break
+    return added
+
+
+def _direct_support(rec: dict, keep: dict, index: PointIndex, cfg: RegisterConfig) -> int:
+    """How many of a photo's direct 2-D/3-D correspondences reproject within ``cfg.max_error_px`` of a pose."""
+    q, pid = np.asarray(keep.get("q", []), int), np.asarray(keep.get("pid", []), int)
+    if len(q) == 0:
+        return 0
+    pose = Pose.from_qt(rec["qvec_wxyz"], rec["tvec"])
+    f, cx, cy = rec["params"]
+    err = _reprojection(pose, f, cx, cy, np.array([index.xyz[p] for p in pid]), keep["kp"][q])
+    return int((err <= cfg.max_error_px).sum())
 
 
 # --------------------------------------------------------------------------- stage
@@ -290,6 +590,34 @@ def to_row(image_id: str, rec: dict, frame: str) -> dict:
         "seconds": rec.get("seconds", np.nan),
     }  # fmt: skip
     return row
+
+
+def method_description(cfg: RegisterConfig) -> str:
+    if cfg.naive:
+        return "naive SIFT + PnP"
+    match = {
+        "global": "one index of all model observations",
+        "retrieval": f"retrieval of {cfg.retrieval_top_k} frames, pairwise matching + F-RANSAC",
+    }.get(cfg.matching, cfg.matching)
+    return f"SIFT ({cfg.preprocess}) -> {match} -> PnP-RANSAC + refinement"
+
+
+def _save_keep(path, keep: dict) -> None:
+    """A photo's features and PnP inliers (for propagation on a resumed run), written atomically."""
+    if "kp" not in keep:
+        return
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **{k: np.asarray(v) for k, v in keep.items()})
+
+
+def _load_keep(path) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError):
+        return None  # damaged: the photo takes no part in propagation
 
 
 def ground_height(model: pycolmap.Reconstruction) -> float:
@@ -337,10 +665,12 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
                 "height": 0,
             }
         else:
-            rec = register_image(read_grey(path), index, cfg, metric=metric, ground_z=ground_z)
+            keep: dict = {}
+            rec = register_image(read_grey(path), index, cfg, metric=metric, ground_z=ground_z, keep=keep)
+            _save_keep(work / f"{row.image_id}.npz", keep)
         rec["seconds"] = time.perf_counter() - t0
         rec["provenance"] = {
-            "method": "naive SIFT + PnP" if cfg.naive else "SIFT (CLAHE) -> model observations -> PnP-RANSAC",
+            "method": method_description(cfg),
             "reached": "direct" if rec["status"] == "registered" else None,
             "pose_frame": frame,
         }
@@ -349,6 +679,28 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         records[row.image_id] = rec
         if rec["status"] != "registered":
             log.debug(f"register: {row.image_id}: {rec.get('failure_reason')}")
+
+    n_propagated = 0
+    if cfg.propagate and not cfg.naive and any(r["status"] != "registered" for r in records.values()):
+        keeps = {i: k for i in records if (k := _load_keep(work / f"{i}.npz")) is not None}
+        if index is None:
+            index = PointIndex.build(model, layout.database)
+        before = {i: r["status"] for i, r in records.items()}
+        t0 = time.perf_counter()
+        n_propagated = propagate(keeps, records, index, cfg, metric=metric, ground_z=ground_z)
+        for image_id, rec in records.items():
+            if before[image_id] != "registered" and rec["status"] == "registered":
+                rec["provenance"] = {
+                    "method": method_description(cfg) + " + tracks carried over from registered historic photos",
+                    "reached": "through historic",
+                    "via": rec.get("via", {}),
+                    "pose_frame": frame,
+                }
+                rec["settings"] = settings
+                rec["seconds"] = rec.get("seconds", 0.0)
+                write_json(work / f"{image_id}.json", rec)
+                _save_keep(work / f"{image_id}.npz", keeps[image_id])
+        log.info(f"register: {n_propagated} more through other historic photos ({time.perf_counter() - t0:.0f} s)")
 
     table = pd.DataFrame([to_row(i, r, frame) for i, r in records.items()], columns=TABLE_COLUMNS)
     write_parquet(layout.registration, table)
@@ -362,6 +714,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "frame": frame,
         "pose_convention": POSE_CONVENTION,
         "naive": cfg.naive,
+        "through_historic": n_propagated,
         "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,
     }
     write_json(layout.registration_report, summary)

@@ -2,12 +2,15 @@
 
 Options (``[sources.options]`` or ``histscene build NAME --contemporary DIR --historic DIR [--gps FILE]``):
 ``contemporary`` and ``historic`` folders, and an optional ``gps`` CSV with one row per contemporary image
-(columns ``image`` (file name), ``lat``, ``lon``, optional ``alt``, ``heading_deg``; common aliases accepted).
+(columns ``image`` (file name), ``lat``, ``lon``, optional ``alt``, ``heading_deg``, ``pano_id``; common aliases
+accepted). ``pano_id`` (frames cut from one panorama, sharing one camera centre) goes into the manifest's
+``extra`` JSON as ``{"pano_id": ...}``.
 Without GPS the scene is built but cannot be metric: every later number says so.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import shutil
@@ -28,6 +31,7 @@ _ALIASES = {
     "lon": ("lon", "lng", "long", "longitude"),
     "alt": ("alt", "altitude", "height"),
     "compass_deg": ("heading_deg", "heading", "compass", "compass_deg", "compass_angle"),
+    "pano_id": ("pano_id", "panorama", "panorama_id", "group"),
 }
 
 
@@ -137,6 +141,13 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
                     gps[col].get(sid) if role == "contemporary" else None
                     for sid, role in zip(frame["source_id"], frame["role"], strict=True)
                 ]
+        if "pano_id" in gps:
+            frame["extra"] = [
+                json.dumps({"pano_id": str(gps["pano_id"].get(sid))})
+                if role == "contemporary" and pd.notna(gps["pano_id"].get(sid))
+                else None
+                for sid, role in zip(frame["source_id"], frame["role"], strict=True)
+            ]
         missing = contemporary["source_id"][~contemporary["source_id"].isin(gps.index)]
         if len(missing):
             log.warning(f"GPS file {opts.gps}: no position for {len(missing)} contemporary image(s)")

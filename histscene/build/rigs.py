@@ -1,0 +1,240 @@
+"""Panorama structure of street-level frames: groups, duplicates, stitch-aware pairs and focal self-calibration.
+
+Street View style sources cut several frames (headings) out of one panorama: they share one camera centre, so
+pairs inside a panorama are pure rotations (no triangulation, but exact relative orientation) and every useful
+baseline lies *between* panoramas. Plain GPS-nearest pairing then spends its budget on frames of the same
+panorama (they are all at distance 0) and the model falls apart into fragments. Here:
+
+- :func:`pano_groups` assigns each frame a group: the manifest's ``extra.pano_id`` where the source gives one,
+  else the frames' identical GPS position;
+- :func:`duplicate_primary` finds byte-identical frames (same ``sha256``), which such sources emit when a
+  panorama is requested more than once; a duplicate is matched only with its primary (it registers with the
+  same pose at the cost of one pair);
+- :func:`pano_pairs` pairs all frames of one panorama with each other and with all frames of the
+  ``neighbours`` nearest other panoramas (GPS, within ``max_distance_m``);
+- :func:`focal_from_rotation` recovers the focal length from the homography of a pure-rotation pair
+  (``K⁻¹ H K`` must be a rotation), so every frame gets a focal prior even without EXIF.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+
+def pano_groups(manifest: pd.DataFrame) -> dict[str, str]:
+    """Image path -> panorama group key (``pano:<id>`` from ``extra.pano_id``, else ``gps:<lat>,<lon>``).
+
+    Images with neither a pano id nor GPS get their own group (``img:<path>``).
+    """
+    groups: dict[str, str] = {}
+    for row in manifest.itertuples():
+        extra = {}
+        raw = getattr(row, "extra", None)
+        if isinstance(raw, str) and raw:
+            try:
+                extra = json.loads(raw)
+            except json.JSONDecodeError:
+                extra = {}
+        pano = extra.get("pano_id") if isinstance(extra, dict) else None
+        if pano:
+            groups[row.path] = f"pano:{pano}"
+        elif np.isfinite(row.lat) and np.isfinite(row.lon):
+            groups[row.path] = f"gps:{row.lat:.7f},{row.lon:.7f}"
+        else:
+            groups[row.path] = f"img:{row.path}"
+    return groups
+
+
+def duplicate_primary(manifest: pd.DataFrame) -> dict[str, str]:
+    """Duplicate image path -> its primary (the first path, in sorted order, with the same ``sha256``)."""
+    out: dict[str, str] = {}
+    if "sha256" not in manifest:
+        return out
+    first: dict[str, str] = {}
+    for path, digest in sorted(zip(manifest["path"], manifest["sha256"], strict=True)):
+        if not isinstance(digest, str) or not digest:
+            continue
+        if digest in first:
+            out[path] = first[digest]
+        else:
+            first[digest] = path
+    return out
+
+
+def pano_pairs(
+    groups: dict[str, str],
+    centres_enu: dict[str, np.ndarray],
+    duplicates: dict[str, str],
+    *,
+    neighbours: int,
+    max_distance_m: float,
+) -> set[tuple[str, str]]:
+    """Stitch-aware pairs of image paths (sorted tuples).
+
+    groups: path -> group key; centres_enu: group key -> (3,) ENU position (NaN: unknown, paired with every
+    group); duplicates: duplicate path -> primary path. All frames of a group are paired with each other and
+    with all frames of its ``neighbours`` nearest groups within ``max_distance_m`` (horizontal metres).
+    """
+    members: dict[str, list[str]] = {}
+    for path, g in sorted(groups.items()):
+        if path not in duplicates:
+            members.setdefault(g, []).append(path)
+    keys = sorted(members)
+    xy = np.array([np.asarray(centres_enu.get(k, np.full(3, np.nan)), float)[:2] for k in keys]).reshape(-1, 2)
+    known = ~np.isnan(xy).any(axis=1)
+    pairs: set[tuple[str, str]] = set()
+
+    def link(a: list[str], b: list[str]) -> None:
+        for x in a:
+            for y in b:
+                if x != y:
+                    pairs.add(tuple(sorted((x, y))))
+
+    for i, k in enumerate(keys):
+        link(members[k], members[k])
+        if not known[i]:
+            others = [j for j in range(len(keys)) if j != i]
+        else:
+            d = np.linalg.norm(xy - xy[i], axis=1)
+            d[~known] = 0.0  # groups without GPS are paired with everything
+            d[i] = np.inf
+            order = np.argsort(d, kind="stable")
+            others = [j for j in order[:neighbours] if d[j] <= max_distance_m]
+            others += [j for j in np.flatnonzero(~known) if j not in others]
+        for j in others:
+            link(members[k], members[keys[j]])
+    for dup, primary in sorted(duplicates.items()):
+        pairs.add(tuple(sorted((dup, primary))))
+    return pairs
+
+
+def _rotation_defect(h: np.ndarray, f: float, c: np.ndarray) -> float:
+    """How far ``K⁻¹ H K`` (scaled to unit determinant) is from a rotation (Frobenius norm of M Mᵀ − I)."""
+    k = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
+    m = np.linalg.inv(k) @ h @ k
+    det = np.linalg.det(m)
+    if not np.isfinite(det) or abs(det) < 1e-12:
+        return np.inf
+    m = m / np.cbrt(det)
+    return float(np.linalg.norm(m @ m.T - np.eye(3)))
+
+
+def focal_from_rotation(h: np.ndarray, width: int, height: int, *, lo: float = 0.2, hi: float = 5.0) -> float:
+    """Focal length (px) that makes the pure-rotation homography ``h`` (3, 3; pixels) a rotation.
+
+    Searched on a log grid between ``lo`` and ``hi`` × max(width, height), principal point at the centre,
+    then refined by golden-section search. Returns NaN when the best fit is not a rotation (defect > 0.05)
+    or lies on the search boundary.
+    """
+    c = np.array([width / 2.0, height / 2.0])
+    size = max(width, height)
+    grid = size * np.geomspace(lo, hi, 80)
+    costs = np.array([_rotation_defect(h, f, c) for f in grid])
+    i = int(np.argmin(costs))
+    if i in (0, len(grid) - 1) or not np.isfinite(costs[i]):
+        return float("nan")
+    a, b = grid[i - 1], grid[i + 1]
+    g = (np.sqrt(5) - 1) / 2
+    for _ in range(40):
+        x1, x2 = b - g * (b - a), a + g * (b - a)
+        if _rotation_defect(h, x1, c) < _rotation_defect(h, x2, c):
+            b = x2
+        else:
+            a = x1
+    f = (a + b) / 2
+    return float(f) if _rotation_defect(h, f, c) < 0.05 else float("nan")
+
+
+def cam_from_enu_heading(heading_deg: float) -> np.ndarray:
+    """cam_from_world rotation (3, 3) of a level camera (OpenCV axes) looking ``heading_deg`` clockwise from north.
+
+    World frame ENU (x east, y north, z up); the camera's z axis is (sin h, cos h, 0), its y axis points down.
+    """
+    h = np.radians(heading_deg)
+    z = np.array([np.sin(h), np.cos(h), 0.0])
+    y = np.array([0.0, 0.0, -1.0])
+    x = np.cross(y, z)
+    return np.stack([x, y, z])
+
+
+def yaw_from_rotation_homography(h: np.ndarray, focal_px: float, width: int, height: int) -> float:
+    """Heading change (degrees, clockwise seen from above) from image 1 to image 2 of a pure-rotation pair.
+
+    ``h`` (3, 3) maps image-1 pixels to image-2 pixels; ``K⁻¹ h K`` ∝ cam2_from_cam1, whose rotation about
+    the (level) camera's y axis is the heading change. NaN when the rotation is not close to a pure yaw.
+    """
+    k = np.array([[focal_px, 0, width / 2.0], [0, focal_px, height / 2.0], [0, 0, 1.0]])
+    m = np.linalg.inv(k) @ h @ k
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        r = -r
+    yaw = np.degrees(np.arctan2(-r[0, 2], r[0, 0]))
+    tilt = np.degrees(np.arccos(np.clip(r[1, 1], -1, 1)))  # rotation away from the y (vertical) axis
+    return float(yaw) if tilt < 10 else float("nan")
+
+
+def write_pano_rigs(database, manifest: pd.DataFrame, headings: dict[str, float] | None = None) -> dict:
+    """Model each panorama as a camera rig: its frames share the rig's pose (one centre), each is a sensor
+    whose rotation from the rig follows its heading (``compass_deg``; level cameras assumed).
+
+    Replaces the database's rigs and frames: one rig + one frame per panorama group of ≥ 2 frames with known
+    headings (reference sensor: the first frame); every other image keeps a trivial rig of its own. Returns
+    diagnostics (counts). ``headings``: path -> heading (degrees) for frames whose manifest heading is missing.
+    """
+    import pycolmap  # local: rigs.py's pure functions do not need it
+
+    groups = pano_groups(manifest)
+    heading = dict(zip(manifest["path"], manifest.get("compass_deg", pd.Series(np.nan, index=manifest.index)),
+                       strict=True))  # fmt: skip
+    for path, value in (headings or {}).items():
+        if not np.isfinite(heading.get(path, np.nan)):
+            heading[path] = value
+    db = pycolmap.Database.open(database)
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.name)
+        members: dict[str, list] = {}
+        for im in images:
+            h = heading.get(im.name)
+            if h is not None and np.isfinite(h):
+                members.setdefault(groups.get(im.name, f"img:{im.name}"), []).append(im)
+        rigged = {k: v for k, v in members.items() if len(v) >= 2}
+        in_rig = {im.image_id for v in rigged.values() for im in v}
+        db.clear_frames()
+        db.clear_rigs()
+        n_rigs = 0
+        for key in sorted(rigged):
+            ims = rigged[key]
+            ref = ims[0]
+            r_ref = cam_from_enu_heading(heading[ref.name])
+            rig = pycolmap.Rig()
+            rig.add_ref_sensor(pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=ref.camera_id))
+            for im in ims[1:]:
+                rel = cam_from_enu_heading(heading[im.name]) @ r_ref.T
+                rig.add_sensor(
+                    pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=im.camera_id),
+                    pycolmap.Rigid3d(pycolmap.Rotation3d(rel), np.zeros(3)),
+                )
+            rig_id = db.write_rig(rig)
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            for im in ims:
+                frame.add_data_id(im.data_id)
+            db.write_frame(frame)
+            n_rigs += 1
+        for im in images:
+            if im.image_id in in_rig:
+                continue
+            rig = pycolmap.Rig()
+            rig.add_ref_sensor(pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=im.camera_id))
+            rig_id = db.write_rig(rig)
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(im.data_id)
+            db.write_frame(frame)
+    finally:
+        db.close()
+    return {"rigs": n_rigs, "images_in_rigs": len(in_rig), "images_alone": len(images) - len(in_rig)}

@@ -1,0 +1,312 @@
+"""Panorama grouping, stitch-aware pairs, focal self-calibration, retrieval matching and the acceptance rule."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from histscene.build.register import PointIndex, acceptance, propagate
+from histscene.build.rigs import (
+    cam_from_enu_heading,
+    duplicate_primary,
+    focal_from_rotation,
+    pano_groups,
+    pano_pairs,
+    write_pano_rigs,
+    yaw_from_rotation_homography,
+)
+from histscene.config import RegisterConfig
+from histscene.geometry import Pose
+
+
+def _manifest(rows):
+    return pd.DataFrame(rows, columns=["path", "lat", "lon", "extra", "sha256"])
+
+
+def test_pano_groups_prefer_pano_id_then_gps_then_own_group():
+    m = _manifest(
+        [
+            ("a.jpg", 46.0, 6.0, json.dumps({"pano_id": "P1"}), "1"),
+            ("b.jpg", 46.1, 6.1, json.dumps({"pano_id": "P1"}), "2"),  # GPS differs, pano id wins
+            ("c.jpg", 46.2, 6.2, None, "3"),
+            ("d.jpg", 46.2, 6.2, None, "4"),  # same GPS as c: same panorama
+            ("e.jpg", np.nan, np.nan, None, "5"),
+        ]
+    )
+    g = pano_groups(m)
+    assert g["a.jpg"] == g["b.jpg"] == "pano:P1"
+    assert g["c.jpg"] == g["d.jpg"] != g["a.jpg"]
+    assert g["e.jpg"] == "img:e.jpg"
+
+
+def test_duplicate_primary_by_sha256():
+    m = _manifest([("b.jpg", 0, 0, None, "x"), ("a.jpg", 0, 0, None, "x"), ("c.jpg", 0, 0, None, "y")])
+    assert duplicate_primary(m) == {"b.jpg": "a.jpg"}
+
+
+def test_pano_pairs_link_neighbouring_panoramas_not_far_ones():
+    groups = {f"{p}{h}.jpg": p for p in "ABCD" for h in range(3)}
+    groups["A0dup.jpg"] = "A"
+    centres = {"A": np.array([0.0, 0, 0]), "B": np.array([5.0, 0, 0]), "C": np.array([11.0, 0, 0])}
+    centres["D"] = np.array([500.0, 0, 0])  # beyond max_distance_m of everyone
+    pairs = pano_pairs(groups, centres, {"A0dup.jpg": "A0.jpg"}, neighbours=1, max_distance_m=50)
+    # inside a panorama: all pairs
+    assert ("A0.jpg", "A1.jpg") in pairs and ("D1.jpg", "D2.jpg") in pairs
+    # A's nearest is B, C's nearest is B: all frames of both linked
+    assert all((f"A{i}.jpg", f"B{j}.jpg") in pairs for i in range(3) for j in range(3))
+    assert ("B0.jpg", "C2.jpg") in pairs
+    # A and C are not neighbours (neighbours=1), D is too far from everyone
+    assert not any("D" in a and "D" not in b or "D" in b and "D" not in a for a, b in pairs)
+    assert ("A0.jpg", "C0.jpg") not in pairs
+    # a duplicate is paired with its primary only
+    assert [p for p in pairs if "A0dup.jpg" in p] == [("A0.jpg", "A0dup.jpg")]
+
+
+def _yaw(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+@pytest.mark.parametrize("f_true", [320.0, 555.0, 900.0])
+def test_focal_from_rotation_recovers_focal(f_true):
+    w, h = 640, 480
+    k = np.array([[f_true, 0, w / 2], [0, f_true, h / 2], [0, 0, 1]])
+    rot = _yaw(45) @ np.array(cv2.Rodrigues(np.array([0.02, 0.0, 0.01]))[0])
+    hom = k @ rot @ np.linalg.inv(k)
+    assert focal_from_rotation(hom * 3.7, w, h) == pytest.approx(f_true, rel=1e-3)
+
+
+def test_focal_from_rotation_rejects_non_rotation():
+    hom = np.array([[1.0, 0.4, 30], [0.0, 1.7, -20], [0.0, 0.0, 1.0]])  # shear + anisotropic scale
+    assert np.isnan(focal_from_rotation(hom, 640, 480))
+
+
+def _project(pose, f, c, pts):
+    cam = pose.transform(pts)
+    return f * cam[:, :2] / cam[:, 2:3] + c
+
+
+def _look(centre, target):
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    r = np.stack([x, y, z])
+    return Pose(r, -r @ centre)
+
+
+def test_retrieval_matching_recovers_correspondences_and_pose():
+    """Two model frames and a query view of one facade: verified pairwise matches give the true 2-D/3-D pairs."""
+    rng = np.random.default_rng(0)
+    n = 400
+    pts = np.c_[rng.uniform(-10, 10, n), np.full(n, 20.0), rng.uniform(0, 12, n)]  # a facade at y = 20 m
+    pts[:, 1] += rng.uniform(-2, 2, n)  # relief, so the fundamental matrix is not degenerate
+    desc = rng.integers(0, 255, (n, 128)).astype(np.uint8)
+    f, c = 500.0, np.array([320.0, 240.0])
+    frame_poses = {
+        1: _look(np.array([-3.0, 0, 1.6]), np.array([0, 20, 5.0])),
+        2: _look(np.array([3.0, 0, 1.6]), np.array([0, 20, 5.0])),
+    }
+    frames = {}
+    obs_d, obs_p, obs_i = [], [], []
+    for iid, pose in frame_poses.items():
+        kp = _project(pose, f, c, pts)
+        noise_kp = rng.uniform(0, 640, (200, 2))
+        noise_d = rng.integers(0, 255, (200, 128)).astype(np.uint8)
+        d = np.clip(desc.astype(int) + rng.integers(-4, 5, desc.shape), 0, 255).astype(np.uint8)
+        frames[iid] = (np.r_[kp, noise_kp], np.r_[d, noise_d], np.r_[np.arange(n), -np.ones(200, int)])
+        obs_d.append(d)
+        obs_p.append(np.arange(n))
+        obs_i.append(np.full(n, iid))
+    descriptors = np.concatenate(obs_d).astype(np.float32)
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    matcher.add([descriptors])
+    matcher.train()
+    index = PointIndex(descriptors, np.concatenate(obs_p), np.concatenate(obs_i), dict(enumerate(pts)), matcher, frames)
+    truth = _look(np.array([0.5, -4.0, 2.0]), np.array([0, 20, 6.0]))
+    q_kp = _project(truth, 600.0, c, pts) + rng.normal(0, 0.5, (n, 2))
+    q_desc = np.clip(desc.astype(int) + rng.integers(-6, 7, desc.shape), 0, 255).astype(np.uint8)
+    cfg = RegisterConfig()
+    top = index.retrieve(q_desc, top_k=2)
+    assert sorted(top) == [1, 2]
+    q, pids, stats = index.match_frames(q_kp, q_desc, top, cfg)
+    assert stats["frames_verified"] == 2
+    assert len(q) > 0.8 * n
+    assert np.mean(q == pids) > 0.99  # query feature i is point i by construction
+
+
+def _rec(**kw):
+    base = {
+        "num_inliers": 100,
+        "inlier_ratio": 0.5,
+        "reproj_rmse_px": 1.0,
+        "focal_px": 800.0,
+        "width": 640,
+        "height": 480,
+        "qvec_wxyz": [1.0, 0, 0, 0],
+        "tvec": [0, 0, 0],
+        "rotation_std_deg": 0.1,
+        "centre_std_m": 0.2,
+    }
+    base.update(kw)
+    return base
+
+
+def test_acceptance_rule_refuses_each_failure_reason():
+    cfg = RegisterConfig()
+    # camera at the origin looking along +z: OpenCV z forward maps to ENU up -> "looks at the sky"
+    level = _look(np.array([0.0, 0, 1.6]), np.array([0.0, 10, 1.6]))
+    good = _rec(qvec_wxyz=level.qvec_wxyz.tolist(), tvec=level.translation.tolist())
+    assert acceptance(good, cfg, metric=True, ground_z=0.0) == []
+    cases = {
+        "inliers": {"num_inliers": 10},
+        "inlier ratio": {"inlier_ratio": 0.05},
+        "RMSE": {"reproj_rmse_px": 9.0},
+        "focal": {"focal_px": 50.0},
+        "rotation uncertain": {"rotation_std_deg": 3.0},
+        "centre uncertain": {"centre_std_m": 4.0},
+    }
+    for word, change in cases.items():
+        reasons = acceptance({**good, **change}, cfg, metric=True, ground_z=0.0)
+        assert len(reasons) == 1 and word in reasons[0], (word, reasons)
+    below = _look(np.array([0.0, 0, -20.0]), np.array([0.0, 10, -20.0]))
+    bad = {**good, "qvec_wxyz": below.qvec_wxyz.tolist(), "tvec": below.translation.tolist()}
+    assert any("above the ground" in r for r in acceptance(bad, cfg, metric=True, ground_z=0.0))
+
+
+def test_propagation_registers_a_photo_through_a_registered_historic_photo():
+    """A photo with too few direct 2-D/3-D matches to register alone gets tracks from a registered photo;
+    without direct matches that agree (anchoring not validated) the same pose is refused."""
+    rng = np.random.default_rng(1)
+    n = 400
+    pts = np.c_[rng.uniform(-10, 10, n), 20.0 + rng.uniform(-2, 2, n), rng.uniform(0, 12, n)]
+    desc = rng.integers(0, 255, (n, 128)).astype(np.uint8)
+    c = np.array([320.0, 240.0])
+
+    def noisy(d):
+        return np.clip(d.astype(int) + rng.integers(-5, 6, d.shape), 0, 255).astype(np.uint8)
+
+    src_pose = _look(np.array([-2.0, -3.0, 1.8]), np.array([0, 20, 5.0]))
+    tgt_pose = _look(np.array([2.5, -5.0, 2.0]), np.array([1.0, 20, 6.0]))
+    keeps = {
+        "src": {
+            "kp": _project(src_pose, 600.0, c, pts),
+            "desc": noisy(desc),
+            "inlier_q": np.arange(n),
+            "inlier_pid": np.arange(n),
+        },
+        "tgt": {
+            "kp": _project(tgt_pose, 700.0, c, pts) + rng.normal(0, 0.5, (n, 2)),
+            "desc": noisy(desc),
+            "q": np.arange(20),  # 20 direct matches: fewer than the 30 inliers a pose needs
+            "pid": np.arange(20),
+        },
+    }
+    records = {"src": {"status": "registered"}, "tgt": {"status": "failed", "width": 640, "height": 480}}
+    unanchored = {k: dict(v) for k, v in keeps.items()}
+    unanchored["tgt"].update(q=np.zeros(0, int), pid=np.zeros(0, int))
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    index = PointIndex(np.zeros((0, 128), np.float32), np.zeros(0, int), np.zeros(0, int), dict(enumerate(pts)),
+                       matcher)  # fmt: skip
+    added = propagate(keeps, records, index, RegisterConfig(), metric=True, ground_z=0.0)
+    rec = records["tgt"]
+    assert added == 1 and rec["status"] == "registered", rec.get("failure_reason")
+    est = Pose.from_qt(rec["qvec_wxyz"], rec["tvec"])
+    assert np.linalg.norm(est.centre - tgt_pose.centre) < 0.3
+    assert rec["focal_px"] == pytest.approx(700.0, rel=0.02)
+    assert rec["via"]["src"] > 0.8 * n
+    assert len(keeps["tgt"]["inlier_q"]) > 0.8 * n  # it can anchor others in the next round
+    assert rec["direct_inliers"] == 20
+
+    records = {"src": {"status": "registered"}, "tgt": {"status": "failed", "width": 640, "height": 480}}
+    assert propagate(unanchored, records, index, RegisterConfig(), metric=True, ground_z=0.0) == 0
+    assert "propagation_failure" in records["tgt"] and "direct" in records["tgt"]["propagation_failure"]
+
+
+def test_propagation_refuses_when_the_carried_tracks_are_inconsistent():
+    """Tracks carried over from a photo whose 'inliers' point at random 3-D points give no accepted pose."""
+    rng = np.random.default_rng(2)
+    n = 300
+    pts = np.c_[rng.uniform(-10, 10, n), 20.0 + rng.uniform(-2, 2, n), rng.uniform(0, 12, n)]
+    desc = rng.integers(0, 255, (n, 128)).astype(np.uint8)
+    c = np.array([320.0, 240.0])
+    src_pose = _look(np.array([-2.0, -3.0, 1.8]), np.array([0, 20, 5.0]))
+    tgt_pose = _look(np.array([2.5, -5.0, 2.0]), np.array([1.0, 20, 6.0]))
+    keeps = {
+        "src": {
+            "kp": _project(src_pose, 600.0, c, pts),
+            "desc": desc,
+            "inlier_q": np.arange(n),
+            "inlier_pid": rng.permutation(n),
+        },  # fmt: skip
+        "tgt": {"kp": _project(tgt_pose, 700.0, c, pts), "desc": desc, "q": np.zeros(0, int), "pid": np.zeros(0, int)},
+    }
+    records = {"src": {"status": "registered"}, "tgt": {"status": "failed", "width": 640, "height": 480}}
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    index = PointIndex(np.zeros((0, 128), np.float32), np.zeros(0, int), np.zeros(0, int), dict(enumerate(pts)),
+                       matcher)  # fmt: skip
+    assert propagate(keeps, records, index, RegisterConfig(), metric=True, ground_z=0.0) == 0
+    assert records["tgt"]["status"] != "registered"
+
+
+def test_cam_from_enu_heading_looks_along_the_heading():
+    for h, look in ((0, [0, 1, 0]), (90, [1, 0, 0]), (180, [0, -1, 0])):
+        r = cam_from_enu_heading(h)
+        assert np.allclose(r.T @ [0, 0, 1], look, atol=1e-12)  # optical axis in ENU
+        assert np.allclose(r.T @ [0, 1, 0], [0, 0, -1])  # image y points down
+        assert np.isclose(np.linalg.det(r), 1.0)
+
+
+def test_write_pano_rigs_groups_frames_with_heading_rotations(tmp_path):
+    pycolmap = pytest.importorskip("pycolmap")
+    db_path = tmp_path / "database.db"
+    db = pycolmap.Database.open(db_path)
+    names = ["p0.jpg", "p1.jpg", "p2.jpg", "q0.jpg", "q1.jpg", "lone.jpg"]
+    for name in names:
+        cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", 320.0, 640, 640)
+        cam.camera_id = db.write_camera(cam)
+        db.write_image(pycolmap.Image(name=name, camera_id=cam.camera_id))
+    db.close()
+    manifest = pd.DataFrame(
+        {
+            "path": names,
+            "lat": [46.0] * 3 + [46.001] * 2 + [46.002],
+            "lon": [6.0] * 6,
+            "extra": [json.dumps({"pano_id": "P"})] * 3 + [json.dumps({"pano_id": "Q"})] * 2 + [None],
+            "compass_deg": [0.0, 90.0, 180.0, 45.0, np.nan, 10.0],  # q1 has no heading: not in a rig
+        }
+    )
+    out = write_pano_rigs(db_path, manifest)
+    assert out == {"rigs": 1, "images_in_rigs": 3, "images_alone": 3}
+    db = pycolmap.Database.open(db_path)
+    try:
+        images = {im.name: im for im in db.read_all_images()}
+        frames = db.read_all_frames()
+        rigs = {r.rig_id: r for r in db.read_all_rigs()}
+    finally:
+        db.close()
+    assert len(frames) == 4  # the P rig + three trivial frames
+    big = next(f for f in frames if f.num_data_ids() == 3)
+    rig = rigs[big.rig_id]
+    assert rig.ref_sensor_id.id == images["p0.jpg"].camera_id
+    for name, heading in (("p1.jpg", 90.0), ("p2.jpg", 180.0)):
+        sensor = pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=images[name].camera_id)
+        rel = np.asarray(rig.sensor_from_rig(sensor).rotation.matrix())
+        assert np.allclose(rel, cam_from_enu_heading(heading) @ cam_from_enu_heading(0.0).T, atol=1e-9)
+
+
+@pytest.mark.parametrize(("h1", "h2"), [(0.0, 45.0), (180.0, 247.5), (315.0, 10.0)])
+def test_yaw_from_rotation_homography_gives_the_heading_change(h1, h2):
+    f, w, h = 321.0, 640, 640
+    k = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    rel = cam_from_enu_heading(h2) @ cam_from_enu_heading(h1).T  # cam2_from_cam1
+    hom = k @ rel @ np.linalg.inv(k)
+    delta = (h2 - h1 + 180) % 360 - 180
+    assert yaw_from_rotation_homography(hom * 0.5, f, w, h) == pytest.approx(delta, abs=1e-6)
+    tilted = k @ rel @ np.array(cv2.Rodrigues(np.array([0.5, 0.0, 0.0]))[0]) @ np.linalg.inv(k)
+    assert np.isnan(yaw_from_rotation_homography(tilted, f, w, h))  # 29° of pitch is no pure yaw
