@@ -42,9 +42,10 @@ def main() -> None:
     parts = [
         "# Scene configs",
         "",
-        "A scene is described by a TOML file: the built-in ones live in `histscene/scenes/*.toml` (`histscene scenes`",
-        "lists them); `histscene build path/to/scene.toml` builds your own. The resolved config (defaults filled in) is",
-        "saved as `config.toml` in the scene folder. Unknown keys and wrong types are errors that name the key.",
+        "A scene is described by a TOML file: the built-in ones live in `histscene/scenes/*.toml`",
+        "(`histscene scenes` lists them); `histscene build path/to/scene.toml` builds your own. The resolved config",
+        "(defaults filled in) is saved as `config.toml` in the scene folder. Unknown keys and wrong types are errors",
+        "that name the key.",
         "This page is generated from the config dataclasses by `python tools/config_doc.py`.",
         "",
         "```toml",
