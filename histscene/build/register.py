@@ -422,12 +422,16 @@ def solve_pose(
     pose = Pose(np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation))
     focal, cx, cy = float(camera.focal_length), w / 2.0, h / 2.0
     centre_std = rot_std = float("nan")
-    if cfg.refine_principal_point and not cfg.naive and mask.sum() >= 12:
+    if mask.sum() >= 12:
+        # the refinement's covariance feeds the acceptance rule in every mode (the naive pipeline is judged by
+        # the same rule); its pose and intrinsics are used only when principal-point refinement is on
         ref = refine_pose_intrinsics(pts2d[mask], pts3d[mask], pose, focal, w, h, pp_prior_frac=cfg.pp_prior_frac)
         depth = np.median(pose.transform(pts3d[mask])[:, 2])
         before = np.median(_reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask]))
         # keep the refinement only when it converged to a nearby, better-fitting solution
-        if np.linalg.norm(ref.pose.centre - pose.centre) < 0.2 * depth and np.median(ref.residuals_px) <= before:
+        moved = np.linalg.norm(ref.pose.centre - pose.centre)
+        converged = moved < 0.2 * depth and np.median(ref.residuals_px) <= before
+        if cfg.refine_principal_point and not cfg.naive and converged:
             pose, focal, cx, cy = ref.pose, ref.focal_px, ref.cx, ref.cy
         centre_std, rot_std = ref.centre_std_m, ref.rotation_std_deg
     err = _reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask])
