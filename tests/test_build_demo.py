@@ -49,6 +49,8 @@ def test_every_stage_finished_and_outputs_agree(tiny):
     # a failure stays a failure: no pose for a failed image
     failed = reg[reg.status != "registered"]
     assert failed[["qw", "tx"]].isna().all().all()
+    exact = json.loads(tiny.ground_truth("test-exact").read_text())  # the audit's exact-truth copy of the split
+    assert sorted(exact["queries"]) == sorted(gt["queries"]) and exact["split"] == "test-exact"
     stats = json.loads(tiny.stats.read_text())
     assert stats["test"] + stats["train"] == stats["historic"] == 8
 

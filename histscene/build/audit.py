@@ -22,7 +22,7 @@ from histscene.build.reconstruct import load_model
 from histscene.build.register import read_registration
 from histscene.config import SceneConfig
 from histscene.geometry import Pose, pose_from_rigid3d, rotation_angle_deg, umeyama
-from histscene.layout import SceneLayout, write_json
+from histscene.layout import SceneLayout, read_json, write_json
 
 log = logging.getLogger("histscene.audit")
 
@@ -70,6 +70,32 @@ def _targets_quality(layout: SceneLayout) -> dict | None:
     from histscene.features.truth import selection_quality
 
     return selection_quality(layout)
+
+
+def _write_exact_gt(layout: SceneLayout, truth_df: pd.DataFrame) -> str | None:
+    """gt/test-exact.json: the test queries with their *exact* demo poses instead of the registered ones.
+
+    On the demo, scoring against it measures a method against the truth, not against the SIFT registration
+    (which the sift_pnp baseline would otherwise reproduce exactly).
+    """
+    path = layout.ground_truth("test")
+    if not path.exists():
+        return None
+    gt = read_json(path)
+    truth = truth_df.set_index("image_id")
+    queries = {}
+    for qid in gt["queries"]:
+        r = truth.loc[qid.split("/", 1)[1]]
+        queries[qid] = {
+            "qvec_wxyz": [float(r.qw), float(r.qx), float(r.qy), float(r.qz)],
+            "tvec": [float(r.tx), float(r.ty), float(r.tz)],
+            "camera": {"model": "PINHOLE", "width": int(r.width), "height": int(r.height),
+                       "params": [float(r.fx), float(r.fy), float(r.cx), float(r.cy)]},
+        }  # fmt: skip
+    exact = dict(gt, split="test-exact", queries=queries, how=gt.get("how", "") + "; poses: exact demo truth")
+    exact["dataset_version"] = f"{gt['dataset_version']}-exact"
+    write_json(layout.ground_truth("test-exact"), exact)
+    return layout.rel(layout.ground_truth("test-exact"))
 
 
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
@@ -152,6 +178,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         },
     }
     report["targets"] = _targets_quality(layout)
+    report["exact_ground_truth"] = _write_exact_gt(layout, truth_df)
     write_json(layout.audit, report)
     return {k: v for k, v in report.items() if k != "historic"} | {
         "historic": {k: v for k, v in report["historic"].items() if k != "per_image"}
