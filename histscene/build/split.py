@@ -35,7 +35,10 @@ def _accepted_ids(layout: SceneLayout) -> list[str] | None:
 def _targets(layout: SceneLayout, contemporary: pd.DataFrame) -> tuple[list[str], str]:
     if layout.targets.exists():
         sel = pd.read_parquet(layout.targets)
-        return sorted(sel.loc[sel["kept"], "image_id"]), "CLIP-filtered (see targets/report.json)"
+        used = sorted(set(sel["embedder_used"].astype(str))) if "embedder_used" in sel else ["?"]
+        fallback = bool(sel["fallback"].any()) if "fallback" in sel else False
+        how = f"filtered by {', '.join(used)}" + (" (offline fallback for CLIP)" if fallback else "")
+        return sorted(sel.loc[sel["kept"], "image_id"]), how + " (see targets/report.json)"
     return sorted(contemporary["image_id"]), "all contemporary images (target filter not run)"
 
 
