@@ -144,17 +144,22 @@ def _set_focal_priors(database: Path, manifest: pd.DataFrame) -> int:
             f = focal.get(image.name)
             if f is None or not np.isfinite(f) or f <= 0:
                 continue
-            cam = db.read_camera(image.camera_id)
-            params = np.array(cam.params)
-            for i in cam.focal_length_idxs():
-                params[i] = f
-            cam.params = params
-            cam.has_prior_focal_length = True
-            db.update_camera(cam)
+            _set_focal_prior(db, image.camera_id, f)
             n += 1
     finally:
         db.close()
     return n
+
+
+def _set_focal_prior(db: pycolmap.Database, camera_id: int, focal_px: float) -> None:
+    """Set a camera's focal length (px) in the database and mark it as a prior for the mapper."""
+    cam = db.read_camera(camera_id)
+    params = np.array(cam.params)
+    for i in cam.focal_length_idxs():
+        params[i] = focal_px
+    cam.params = params
+    cam.has_prior_focal_length = True
+    db.update_camera(cam)
 
 
 def _panorama_focal_priors(database: Path, manifest: pd.DataFrame) -> dict:
@@ -191,13 +196,7 @@ def _panorama_focal_priors(database: Path, manifest: pd.DataFrame) -> dict:
             if g is None:
                 continue
             f = float(np.median(per_group[g])) if g in per_group else overall
-            cam = db.read_camera(image.camera_id)
-            params = np.array(cam.params)
-            for i in cam.focal_length_idxs():
-                params[i] = f
-            cam.params = params
-            cam.has_prior_focal_length = True
-            db.update_camera(cam)
+            _set_focal_prior(db, image.camera_id, f)
             n += 1
     finally:
         db.close()
