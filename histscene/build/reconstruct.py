@@ -40,7 +40,7 @@ from histscene.layout import SceneLayout, atomic_path, write_json
 log = logging.getLogger("histscene.reconstruct")
 
 
-class ReconstructionError(RuntimeError):
+class ReconstructionError(ValueError):
     """SfM produced no usable model; the message says what was tried."""
 
 
