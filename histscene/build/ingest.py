@@ -14,40 +14,9 @@ import pandas as pd
 from histscene.build.images import ImageError, check_image
 from histscene.config import SceneConfig
 from histscene.layout import ROLES, SceneLayout, write_json, write_parquet
-from histscene.sources import get_source
+from histscene.sources import MANIFEST_COLUMNS, get_source, manifest_frame
 
 log = logging.getLogger("histscene.ingest")
-
-MANIFEST_COLUMNS = [
-    "image_id", "role", "source", "source_id", "path", "url", "licence", "licence_url", "creator",
-    "attribution", "title", "date", "year", "lat", "lon", "alt", "compass_deg", "focal_px", "width",
-    "height", "sha256", "extra",
-]  # fmt: skip
-
-
-def normalise_manifest(rows: pd.DataFrame) -> pd.DataFrame:
-    """Columns in the documented order and types; missing optional columns become nulls."""
-    rows = rows.copy()
-    for col in MANIFEST_COLUMNS:
-        if col not in rows:
-            rows[col] = None
-    rows = rows[MANIFEST_COLUMNS]
-    for col in ("lat", "lon", "alt", "compass_deg", "focal_px"):
-        rows[col] = pd.to_numeric(rows[col], errors="coerce").astype("float64")
-    for col in ("year", "width", "height"):
-        rows[col] = pd.to_numeric(rows[col], errors="coerce").astype("Int64")
-    for col in set(MANIFEST_COLUMNS) - {
-        "lat",
-        "lon",
-        "alt",
-        "compass_deg",
-        "focal_px",
-        "year",
-        "width",
-        "height",
-    }:
-        rows[col] = rows[col].astype("string")
-    return rows.sort_values("image_id", kind="stable").reset_index(drop=True)
 
 
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
@@ -61,7 +30,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         if source.role != "both":
             rows = rows[rows["role"] == source.role]
         frames.append(rows)
-    rows = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=MANIFEST_COLUMNS)
+    rows = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(MANIFEST_COLUMNS))
     dup = rows["image_id"][rows["image_id"].duplicated()].tolist()
     if dup:
         raise ValueError(f"two sources produced the same image id(s): {dup[:5]}")
@@ -81,7 +50,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     rows = rows.loc[keep]
     summary: dict = {"rejected": len(rejected)}
     for role in ROLES:
-        part = normalise_manifest(rows[rows["role"] == role])
+        part = manifest_frame(rows[rows["role"] == role])
         write_parquet(layout.manifest(role), part)
         summary[role] = len(part)
     write_json(layout.ingest_report, {"rejected": rejected})
@@ -100,7 +69,5 @@ def read_manifest(layout: SceneLayout, role: str) -> pd.DataFrame:
     """The manifest of one role (raises FileNotFoundError naming the stage to run first)."""
     path = layout.manifest(role)
     if not path.exists():
-        raise FileNotFoundError(
-            f"{path} is missing: run the ingest stage first (histscene build {layout.name})"
-        )
+        raise FileNotFoundError(f"{path} is missing: run the ingest stage first (histscene build {layout.name})")
     return pd.read_parquet(path)

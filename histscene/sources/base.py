@@ -19,36 +19,12 @@ import pandas as pd
 from histscene.config import ConfigError, SceneConfig, SourceConfig, from_dict
 from histscene.geometry import enu_to_geodetic
 from histscene.layout import SceneLayout, write_json, write_parquet
+from histscene.sources import MANIFEST_COLUMNS, manifest_frame
 from histscene.sources import filters as F
 from histscene.sources.download import DownloadOptions, DownloadTask, download_all
 from histscene.sources.http import HttpClient, HttpConfig
 
 log = logging.getLogger(__name__)
-
-MANIFEST_COLUMNS: dict[str, str] = {
-    "image_id": "string",
-    "role": "string",
-    "source": "string",
-    "source_id": "string",
-    "path": "string",
-    "url": "string",
-    "licence": "string",
-    "licence_url": "string",
-    "creator": "string",
-    "attribution": "string",
-    "title": "string",
-    "date": "string",
-    "year": "Int64",
-    "lat": "float64",
-    "lon": "float64",
-    "alt": "float64",
-    "compass_deg": "float64",
-    "focal_px": "float64",
-    "width": "Int64",
-    "height": "Int64",
-    "sha256": "string",
-    "extra": "string",
-}
 
 
 @dataclass(kw_only=True)
@@ -97,15 +73,7 @@ def empty_manifest() -> pd.DataFrame:
 
 def to_manifest(rows: list[dict]) -> pd.DataFrame:
     """Rows -> a DataFrame with exactly the manifest columns and dtypes, sorted by image id."""
-    if not rows:
-        return empty_manifest()
-    df = pd.DataFrame([{c: r.get(c) for c in MANIFEST_COLUMNS} for r in rows])
-    for c, t in MANIFEST_COLUMNS.items():
-        if t == "float64":
-            df[c] = pd.to_numeric(df[c], errors="coerce").astype("float64")
-        else:
-            df[c] = df[c].astype(t)
-    return df.sort_values("image_id", kind="stable").reset_index(drop=True)
+    return manifest_frame(rows) if rows else empty_manifest()
 
 
 def _clean(v):

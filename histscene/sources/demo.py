@@ -12,15 +12,9 @@ import pandas as pd
 from histscene.config import SceneConfig, SourceConfig
 from histscene.demo.generate import PRESETS, generate
 from histscene.layout import ROLES, SceneLayout
+from histscene.sources import manifest_frame
 
 OPTIONS = {"preset": str, "seed": int}  # option name -> type
-MANIFEST_COLUMNS = {
-    "image_id": "string", "role": "string", "source": "string", "source_id": "string", "path": "string",
-    "url": "string", "licence": "string", "licence_url": "string", "creator": "string", "attribution": "string",
-    "title": "string", "date": "string", "year": "Int64", "lat": "float64", "lon": "float64", "alt": "float64",
-    "compass_deg": "float64", "focal_px": "float64", "width": "Int64", "height": "Int64", "sha256": "string",
-    "extra": "string",
-}  # fmt: skip
 
 
 def _options(source: SourceConfig) -> dict:
@@ -50,5 +44,4 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
         roles=roles,
         overwrite=overwrite,
     )
-    frame = rows.reindex(columns=list(MANIFEST_COLUMNS))
-    return frame.astype(MANIFEST_COLUMNS)
+    return manifest_frame(rows)
