@@ -19,7 +19,7 @@ from histscene.config import (
     get_scene_config,
     load_config,
 )
-from histscene.layout import SceneLayout, resolve_root
+from histscene.layout import SceneLayout, read_json, resolve_root
 
 log = logging.getLogger("histscene.build")
 
@@ -91,13 +91,10 @@ def build_scene(
     summaries = {r.stage: r.summary for r in results}
     if "audit" in summaries and layout.audit.exists():
         from histscene.build.audit import format_audit
-        from histscene.layout import read_json
 
         print()
         print(format_audit(read_json(layout.audit)))
     if layout.stats.exists():
-        from histscene.layout import read_json
-
         s = read_json(layout.stats)
         print()
         print(
