@@ -282,3 +282,33 @@ def test_scene_json_round_trip(tiny):
         assert a.material == b.material and a.seed == b.seed and a.present_in == b.present_in
         np.testing.assert_allclose(a.origin, b.origin, atol=1e-6)
         np.testing.assert_allclose(a.normal, b.normal, atol=1e-6)
+
+
+def test_distractor_chains_turn_away_step_by_step():
+    """Default-style distractors: a walker's turn view sees the monument's edge, the next steps do not, and
+    consecutive views stand 1-2 m apart and turn further away (so they overlap and SfM can place them)."""
+    scene = build_scene(0)
+    preset = dataclasses.replace(
+        get_preset("tiny"), n_contemporary=20, distractor_fraction=0.2, distractor_chain=2, ring_arc_deg=(0, 360)
+    )
+    shots = plan_shots(scene, preset, 0, roles=("contemporary",))
+    kinds = [s.kind for s in shots]
+    assert kinds.count("distractor") == 4 and kinds.count("turn") == 2 and len(shots) == 20
+    w, h = preset.contemporary_size
+    for start in [i for i, k in enumerate(kinds) if k == "turn"]:
+        chain = shots[start : start + 3]
+        assert [s.kind for s in chain] == ["turn", "distractor", "distractor"]
+        fractions = [
+            render_view(scene, s.pose, s.k_render, w, h, with_rgb=False)["landmark_mask"].mean() for s in chain
+        ]
+        assert fractions[0] >= 0.02 and fractions[1] == 0 and fractions[2] == 0
+        centres = np.stack([s.pose.centre for s in chain])
+        steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+        assert (steps > 0.9).all() and (steps < 2.1).all()
+        # the angle between the optical axis (horizontal part) and the direction to the monument grows
+        away = []
+        for s in chain:
+            axis, to_monument = s.pose.optical_axis[:2], -s.pose.centre[:2]
+            cos = axis @ to_monument / np.linalg.norm(axis) / np.linalg.norm(to_monument)
+            away.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        assert away[0] < away[1] < away[2] and away[0] > 25

@@ -51,6 +51,12 @@ class DemoPreset:
     contemporary_hfov_deg: tuple[float, float] = (55.0, 72.0)  # horizontal field of view of phones / action cams
     camera_height_m: tuple[float, float] = (1.5, 2.0)  # hand-held / head-mounted street-level rigs
     distractor_fraction: float = 0.17  # issue: 15-20 % of contemporary views face away from the landmark
+    # distractors come as a walker turning away, as in a street-level sequence: one "turn" view that still sees
+    # the monument's edge, then this many distractors, each a step further and turned further away, so they
+    # overlap their neighbours (an isolated view of an unseen facade cannot be placed by any SfM); 0: isolated
+    # distractor views facing away, which no SfM can register
+    distractor_chain: int = 2
+    turn_offsets_deg: tuple[float, ...] = (38.0, 72.0, 104.0)  # heading away from the monument per chain member
     street_fraction: float = 0.25  # of the other contemporary views: along the streets rather than the square
     ring_radius_m: tuple[float, float] = (14.0, 36.0)  # square views: distance from the monument centre
     ring_arc_deg: tuple[float, float] = (0.0, 360.0)  # square views: bearings covered (ENU angle from east, CCW)
@@ -90,6 +96,7 @@ PRESETS: dict[str, DemoPreset] = {
         historic_arc_deg=(210.0, 330.0),  # historic views of the same front, so the tests have a test split
         street_fraction=0.0,
         distractor_fraction=0.17,
+        distractor_chain=0,  # isolated distractors: the tests' reference figures (FEATURES.md) are on these
     ),
 }
 
@@ -162,6 +169,62 @@ def _landmark_fraction(scene, pose, k, w, h, epoch) -> float:
     return float(render_view(scene, pose, k, w, h, epoch=epoch, with_rgb=False)["landmark_mask"].mean())
 
 
+def _lone_distractor(rng, scene: DemoScene, preset: DemoPreset, k: np.ndarray) -> Pose:
+    """An isolated view facing away from the monument (``distractor_chain = 0``; nothing else overlaps it)."""
+    w, h = preset.contemporary_size
+    ep = "contemporary"
+    for _ in range(200):
+        if rng.random() < 0.5:
+            c = _ring_position(rng, scene, ep, (12.0, 38.0), rng.uniform(0, 2 * np.pi), preset.camera_height_m)
+        else:
+            c = _street_position(rng, scene, ep, int(rng.integers(4)), (40.0, 90.0), preset.camera_height_m)
+        away = np.arctan2(c[1], c[0]) + rng.uniform(-1.2, 1.2)  # facing away from the monument
+        target = c + np.array([np.cos(away), np.sin(away), rng.uniform(-0.15, 0.1)])
+        pose = look_at_cam_from_world(c, target)
+        if _landmark_fraction(scene, pose, k, w, h, ep) == 0.0:
+            return pose
+    raise RuntimeError("demo: could not find a distractor view without the monument")
+
+
+def _distractor_chain(rng, scene: DemoScene, preset: DemoPreset, members: int) -> list[tuple]:
+    """A walker turning away from the monument: (kind, pose, K, size) of one turn view and ``members`` distractors.
+
+    The turn view sees the monument's edge; each distractor stands 1-2 m further on and is turned further away
+    (``turn_offsets_deg``), so that consecutive views overlap and share triangulable facade points.
+    """
+    w, h = preset.contemporary_size
+    ep = "contemporary"
+    offsets = np.radians(preset.turn_offsets_deg)
+    if members + 1 > len(offsets):
+        raise ValueError(f"demo preset: distractor_chain {members} needs {members + 1} turn_offsets_deg")
+    for _ in range(200):
+        if rng.random() < 0.6:
+            c0 = _ring_position(rng, scene, ep, (14.0, 34.0), rng.uniform(0, 2 * np.pi), preset.camera_height_m)
+        else:
+            c0 = _street_position(rng, scene, ep, int(rng.integers(4)), (40.0, 80.0), preset.camera_height_m)
+        to_monument = np.arctan2(-c0[1], -c0[0])
+        side = rng.choice([-1.0, 1.0])
+        walk = np.array([np.cos(to_monument + side * np.pi / 2), np.sin(to_monument + side * np.pi / 2), 0.0])
+        views, ok, c = [], True, c0
+        for j in range(members + 1):
+            c = c + walk * (rng.uniform(1.0, 2.0) if j else 0.0)  # one step of 1-2 m per view
+            if j and not _free(scene, ep, c[:2]):
+                ok = False
+                break
+            heading = to_monument + side * (offsets[j] + np.radians(rng.uniform(-4, 4)))
+            k = _k(rng.uniform(*preset.contemporary_hfov_deg), w, h)
+            tilt = rng.uniform(0.0, 0.12) if j == 0 else rng.uniform(-0.1, 0.1)
+            pose = look_at_cam_from_world(c, c + np.array([np.cos(heading), np.sin(heading), tilt]))
+            frac = _landmark_fraction(scene, pose, k, w, h, ep)
+            if (j == 0 and frac < 0.02) or (j > 0 and frac > 0.0):
+                ok = False
+                break
+            views.append(("turn" if j == 0 else "distractor", pose, k, (w, h)))
+        if ok:
+            return views
+    raise RuntimeError("demo: could not place a turning walker whose later views do not see the monument")
+
+
 def plan_shots(scene: DemoScene, preset: DemoPreset, seed: int, roles=("contemporary", "historic")) -> list[Shot]:
     """Every camera of the dataset: poses, render intrinsics and sizes (deterministic in ``seed``)."""
     shots: list[Shot] = []
@@ -169,9 +232,11 @@ def plan_shots(scene: DemoScene, preset: DemoPreset, seed: int, roles=("contempo
     w, h = preset.contemporary_size
     n = preset.n_contemporary
     n_dis = int(round(preset.distractor_fraction * n))
-    n_street = int(round(preset.street_fraction * (n - n_dis)))
-    n_ring = n - n_dis - n_street
-    kinds = ["square"] * n_ring + ["street"] * n_street + ["distractor"] * n_dis
+    n_chains = int(np.ceil(n_dis / preset.distractor_chain)) if n_dis and preset.distractor_chain else 0
+    n_street = int(round(preset.street_fraction * (n - n_dis - n_chains)))
+    n_ring = n - n_dis - n_chains - n_street
+    n_alone = 0 if n_chains else n_dis  # distractor_chain = 0: isolated distractor views
+    kinds = ["square"] * n_ring + ["street"] * n_street + ["distractor"] * n_alone
     ep = "contemporary"
     for i, kind in enumerate(kinds):
         k = _k(rng.uniform(*preset.contemporary_hfov_deg), w, h)
@@ -190,19 +255,14 @@ def plan_shots(scene: DemoScene, preset: DemoPreset, seed: int, roles=("contempo
             c = _street_position(rng, scene, ep, i % 4, (40.0, 90.0), preset.camera_height_m)
             pose = look_at_cam_from_world(c, _monument_target(rng))
         else:
-            for _ in range(200):
-                if rng.random() < 0.5:
-                    c = _ring_position(rng, scene, ep, (12.0, 38.0), rng.uniform(0, 2 * np.pi), preset.camera_height_m)
-                else:
-                    c = _street_position(rng, scene, ep, int(rng.integers(4)), (40.0, 90.0), preset.camera_height_m)
-                away = np.arctan2(c[1], c[0]) + rng.uniform(-1.2, 1.2)  # facing away from the monument
-                target = c + np.array([np.cos(away), np.sin(away), rng.uniform(-0.15, 0.1)])
-                pose = look_at_cam_from_world(c, target)
-                if _landmark_fraction(scene, pose, k, w, h, ep) == 0.0:
-                    break
-            else:
-                raise RuntimeError("demo: could not find a distractor view without the monument")
+            pose = _lone_distractor(rng, scene, preset, k)
         shots.append(Shot(f"demo-c{i:03d}", "contemporary", kind, pose, k, (w, h)))
+    left = n_dis
+    for _ in range(n_chains):
+        members = min(preset.distractor_chain, left)
+        left -= members
+        for view in _distractor_chain(rng, scene, preset, members):
+            shots.append(Shot(f"demo-c{len(shots):03d}", "contemporary", *view))
 
     rng = np.random.default_rng([seed, 2])
     m = preset.n_historic
