@@ -99,6 +99,11 @@ class RegisterConfig:
     max_num_features: int = 8192  # historic photos get more features
     ratio_test: float = 0.85  # Lowe ratio; relaxed, then strict geometric verification
     max_error_px: float = 8.0  # PnP-RANSAC inlier threshold, px (at full resolution)
+    guided_rounds: int = 2  # guided matching around the PnP pose (0: off); a round stays only if it adds inliers
+    guided_radius_px: float = 4.0  # guided matching: search radius around each projected model point, px
+    guided_ratio: float = 0.9  # guided matching: best vs second-best candidate point (few candidates per feature)
+    guided_max_distance: float = 200.0  # guided matching: descriptor L2 cap (uint8 RootSIFT, norm 512; REGISTRATION.md)
+    guided_min_inliers: int = 12  # guided matching starts from a PnP pose with at least this many inliers
     min_inliers: int = 30  # acceptance rule: absolute minimum of PnP inliers
     min_inlier_ratio: float = 0.2  # acceptance rule: inliers / 2D-3D correspondences
     max_rmse_px: float = 3.0  # acceptance rule: reprojection RMSE of the inliers
@@ -106,6 +111,9 @@ class RegisterConfig:
     pp_prior_frac: float = 0.05  # one-sigma prior of the principal point around the centre, × image size
     max_centre_std_m: float = 1.0  # acceptance rule: camera-centre standard deviation from the refinement (metric)
     max_rotation_std_deg: float = 1.0  # acceptance rule: rotation standard deviation from the refinement
+    # acceptance rule: (p90 - p10) / median of the inliers' depths; below it an unknown-focal pose is a dolly zoom
+    # away from others that fit as well (the covariance, blind to SfM point error, misses it; REGISTRATION.md)
+    min_depth_spread: float = 0.05
     max_height_m: float = 120.0  # acceptance rule: camera height above the scene's ground (ENU z)
     min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from histscene.build.register import PointIndex, acceptance, propagate
+from histscene.build.register import PointIndex, acceptance, propagate, solve_pose
 from histscene.build.rigs import (
     cam_from_enu_heading,
     duplicate_primary,
@@ -170,6 +170,7 @@ def test_acceptance_rule_refuses_each_failure_reason():
         "focal": {"focal_px": 50.0},
         "rotation uncertain": {"rotation_std_deg": 3.0},
         "centre uncertain": {"centre_std_m": 4.0},
+        "weak perspective": {"depth_spread": 0.01},
     }
     for word, change in cases.items():
         reasons = acceptance({**good, **change}, cfg, metric=True, ground_z=0.0)
@@ -177,6 +178,63 @@ def test_acceptance_rule_refuses_each_failure_reason():
     below = _look(np.array([0.0, 0, -20.0]), np.array([0.0, 10, -20.0]))
     bad = {**good, "qvec_wxyz": below.qvec_wxyz.tolist(), "tvec": below.translation.tolist()}
     assert any("above the ground" in r for r in acceptance(bad, cfg, metric=True, ground_z=0.0))
+
+
+def _facade_index(rng, n: int):
+    """A model of n points on a facade with relief (y ~ 20 m), observed by two frames with noisy descriptors."""
+    pts = np.c_[rng.uniform(-10, 10, n), 20.0 + rng.uniform(-3, 3, n), rng.uniform(0, 12, n)]
+    desc = rng.integers(0, 255, (n, 128)).astype(np.uint8)
+    obs = [np.clip(desc.astype(int) + rng.integers(-4, 5, desc.shape), 0, 255) for _ in range(2)]
+    descriptors = np.concatenate(obs).astype(np.float32)
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    index = PointIndex(descriptors, np.r_[np.arange(n), np.arange(n)], np.r_[np.full(n, 1), np.full(n, 2)],
+                       dict(enumerate(pts)), matcher)  # fmt: skip
+    return pts, desc, index
+
+
+def test_guided_matching_finds_the_true_correspondences_near_a_pose_and_few_near_a_wrong_one():
+    rng = np.random.default_rng(3)
+    n = 600
+    pts, desc, index = _facade_index(rng, n)
+    truth = _look(np.array([1.0, -6.0, 2.0]), np.array([0, 20, 6.0]))
+    c = np.array([320.0, 240.0])
+    kp = np.r_[_project(truth, 700.0, c, pts) + rng.normal(0, 0.5, (n, 2)), rng.uniform(0, 640, (300, 2))]
+    q_desc = np.r_[np.clip(desc.astype(int) + rng.integers(-6, 7, desc.shape), 0, 255),
+                   rng.integers(0, 255, (300, 128))].astype(np.uint8)  # fmt: skip
+    q, pid, stats = index.guided_match(kp, q_desc, truth, (700.0, 320.0, 240.0), (640, 480),
+                                       radius_px=4.0, ratio=0.9, max_distance=200.0)  # fmt: skip
+    inside = (kp[:n, 0] >= 0) & (kp[:n, 0] < 640) & (kp[:n, 1] >= 0) & (kp[:n, 1] < 480)
+    assert len(q) > 0.95 * inside.sum() and np.mean(q == pid) > 0.99
+    wrong = _look(np.array([1.0, -6.0, 2.0]), np.array([1.5, 20, 6.0]))  # turned ~1.6 degrees: ~20 px off
+    q, pid, _ = index.guided_match(kp, q_desc, wrong, (700.0, 320.0, 240.0), (640, 480),
+                                   radius_px=4.0, ratio=0.9, max_distance=200.0)  # fmt: skip
+    assert np.sum(q == pid) < 0.05 * n
+
+
+def test_solve_pose_with_guided_matching_grows_a_few_direct_matches_to_the_whole_view():
+    """40 direct 2-D/3-D matches register the photo; guided matching then finds the other visible points,
+    and the rule still judges the 40 direct ones."""
+    rng = np.random.default_rng(4)
+    n = 600
+    pts, desc, index = _facade_index(rng, n)
+    truth = _look(np.array([-1.0, -7.0, 1.7]), np.array([0.5, 20, 5.0]))
+    c = np.array([320.0, 240.0])
+    kp = _project(truth, 650.0, c, pts) + rng.normal(0, 0.5, (n, 2))
+    q_desc = np.clip(desc.astype(int) + rng.integers(-6, 7, desc.shape), 0, 255).astype(np.uint8)
+    direct = np.arange(40)
+    cfg = RegisterConfig()
+    plain = solve_pose({"width": 640, "height": 480}, kp, direct, direct, index, cfg, metric=True, ground_z=0.0)
+    keep: dict = {}
+    rec = solve_pose({"width": 640, "height": 480}, kp, direct, direct, index, cfg, metric=True, ground_z=0.0,
+                     keep=keep, desc=q_desc)  # fmt: skip
+    assert plain["num_pose_inliers"] == 40 and "guided_rounds" not in plain
+    assert rec["status"] == "registered", rec.get("failure_reason")
+    assert rec["num_inliers"] == 40 and rec["num_pose_inliers"] > 0.8 * n
+    assert np.mean(keep["inlier_q"] == keep["inlier_pid"]) > 0.99
+    est = Pose.from_qt(rec["qvec_wxyz"], rec["tvec"])
+    err = np.linalg.norm(est.centre - truth.centre)
+    assert err < 0.3 and err < np.linalg.norm(Pose.from_qt(plain["qvec_wxyz"], plain["tvec"]).centre - truth.centre)
+    assert rec["centre_std_m"] < 0.5 * plain["centre_std_m"]
 
 
 def test_propagation_registers_a_photo_through_a_registered_historic_photo():

@@ -31,6 +31,7 @@ class Refined:
     residuals_px: np.ndarray  # (N,) reprojection error of each correspondence after refinement
     centre_std_m: float  # largest standard deviation of the camera centre (model units: metres in ENU)
     rotation_std_deg: float  # largest standard deviation of the rotation
+    focal_std_px: float = float("nan")  # standard deviation of the focal length, px
 
 
 def _project(params: np.ndarray, r0: np.ndarray, pts3d: np.ndarray) -> np.ndarray:
@@ -99,4 +100,5 @@ def refine_pose_intrinsics(
         if np.isfinite(rot_cov).all()
         else np.inf
     )
-    return Refined(refined, float(p[6]), float(p[7]), float(p[8]), res, centre_std, rot_std)
+    focal_std = float(np.sqrt(max(cov[6, 6], 0.0))) if np.isfinite(cov[6, 6]) else np.inf
+    return Refined(refined, float(p[6]), float(p[7]), float(p[8]), res, centre_std, rot_std, focal_std)

@@ -181,6 +181,7 @@ class PointIndex:
     matcher: cv2.FlannBasedMatcher
     # per contemporary image: (keypoints (N, 2) px, uint8 descriptors (N, 128), point3D id per keypoint or -1)
     frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
+    frames_cache: dict = field(default_factory=dict)  # derived look-ups, built on first use
 
     @classmethod
     def build(cls, model: pycolmap.Reconstruction, database_path) -> PointIndex:
@@ -259,6 +260,88 @@ class PointIndex:
         arr = np.array(sorted(pairs))
         return arr[:, 0], arr[:, 1], stats
 
+    def _by_point(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(point ids (P,), positions (P, 3), first observation (P,), observation order (M,)), built once."""
+        if "by_point" not in self.frames_cache:
+            order = np.argsort(self.point_ids, kind="stable")
+            pids, start = np.unique(self.point_ids[order], return_index=True)
+            xyz = np.stack([self.xyz[int(p)] for p in pids]) if len(pids) else np.zeros((0, 3))
+            self.frames_cache["by_point"] = (pids, xyz, start, order)
+        return self.frames_cache["by_point"]
+
+    def guided_match(
+        self,
+        kp: np.ndarray,
+        desc: np.ndarray,
+        pose: Pose,
+        intrinsics: tuple[float, float, float],
+        size: tuple[int, int],
+        *,
+        radius_px: float,
+        ratio: float,
+        max_distance: float,
+    ) -> tuple[np.ndarray, np.ndarray, dict]:
+        """2-D -> 3-D matches searched near the projections of every model point under a pose (guided matching).
+
+        kp (N, 2) px, desc (N, 128); pose cam_from_world in the model's frame; intrinsics (f, cx, cy) px of a
+        pinhole; size (width, height). Each model point in front of the camera is projected; the query features
+        within ``radius_px`` of the projection are its candidates; a candidate's distance is the smallest to any
+        observation of the point. A feature keeps its best point if that beats its best *other* candidate point
+        by ``ratio`` and lies within ``max_distance`` (descriptor L2, uint8 RootSIFT units), and each point
+        keeps its best feature.
+        Returns (query indices (K,), point3D ids (K,), stats).
+        """
+        from scipy.spatial import cKDTree
+
+        empty = np.zeros(0, int)
+        pids, xyz, start, order = self._by_point()
+        if len(kp) == 0 or len(pids) == 0:
+            return empty, empty, {"projected": 0, "candidates": 0, "guided": 0}
+        f, cx, cy = intrinsics
+        w, h = size
+        cam = pose.transform(xyz)
+        z = cam[:, 2]
+        front = z > 1e-6
+        uv = f * cam[:, :2] / np.where(front, z, 1.0)[:, None] + [cx, cy]
+        vis = np.flatnonzero(front & (uv[:, 0] > -radius_px) & (uv[:, 0] < w + radius_px) & (uv[:, 1] > -radius_px)
+                             & (uv[:, 1] < h + radius_px))  # fmt: skip
+        near = cKDTree(kp).query_ball_point(uv[vis], radius_px)
+        cand_pt = np.repeat(vis, [len(n) for n in near])
+        cand_kp = np.fromiter((i for n in near for i in n), dtype=np.int64, count=len(cand_pt))
+        stats = {"projected": int(len(vis)), "candidates": int(len(cand_pt))}
+        if len(cand_pt) == 0:
+            return empty, empty, {**stats, "guided": 0}
+        # every (candidate, observation of its point) pair; distance = min over the point's observations
+        ends = np.r_[start[1:], len(order)]
+        n_obs = ends[cand_pt] - start[cand_pt]
+        pair = np.repeat(np.arange(len(cand_pt)), n_obs)
+        offs = np.arange(len(pair)) - np.repeat(np.cumsum(n_obs) - n_obs, n_obs)
+        obs = order[np.repeat(start[cand_pt], n_obs) + offs]
+        a = desc[cand_kp[pair]].astype(np.float32)
+        b = self.descriptors[obs]
+        d_all = np.sqrt(np.maximum(((a - b) ** 2).sum(1), 0.0))
+        dist = np.full(len(cand_pt), np.inf, np.float32)
+        np.minimum.at(dist, pair, d_all)
+        # per feature: best and second-best candidate point
+        by_kp = np.lexsort((dist, cand_kp))
+        kp_sorted, d_sorted, pt_sorted = cand_kp[by_kp], dist[by_kp], cand_pt[by_kp]
+        first = np.r_[True, kp_sorted[1:] != kp_sorted[:-1]]
+        idx_first = np.flatnonzero(first)
+        has_second = np.r_[idx_first[1:], len(kp_sorted)] - idx_first > 1
+        second = np.where(has_second, d_sorted[np.minimum(idx_first + 1, len(d_sorted) - 1)], np.inf)
+        best_d = d_sorted[idx_first]
+        ok = (best_d <= ratio * second) & (best_d <= max_distance)
+        q, pt, bd = kp_sorted[idx_first][ok], pt_sorted[idx_first][ok], best_d[ok]
+        if len(q) == 0:
+            return empty, empty, {**stats, "guided": 0}
+        # per point: its best feature
+        o = np.lexsort((bd, pt))
+        q, pt = q[o], pt[o]
+        keep = np.r_[True, pt[1:] != pt[:-1]]
+        q, pt = q[keep], pt[keep]
+        stats["guided"] = int(len(q))
+        return q, pids[pt], stats
+
     def match(self, desc: np.ndarray, *, ratio: float, k: int = 8) -> tuple[np.ndarray, np.ndarray, dict]:
         """2-D -> 3-D matches: (query feature indices (K,), point3D ids (K,), stats).
 
@@ -315,6 +398,11 @@ def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: flo
     if not 0.3 <= rel_f <= 10:
         reasons.append(f"focal length {result['focal_px']:.0f} px is {rel_f:.2f}× the image size")
     pose = Pose.from_qt(result["qvec_wxyz"], result["tvec"])
+    if result.get("depth_spread", np.inf) < cfg.min_depth_spread:
+        reasons.append(
+            f"weak perspective: the inliers' depths span {100 * result['depth_spread']:.1f} % of their distance "
+            f"(< {100 * cfg.min_depth_spread:.0f} %), so focal length and distance cannot be told apart"
+        )
     if result.get("rotation_std_deg", 0) > cfg.max_rotation_std_deg:
         reasons.append(f"rotation uncertain (σ {result['rotation_std_deg']:.2f}° > {cfg.max_rotation_std_deg}°)")
     if metric and result.get("centre_std_m", 0) > cfg.max_centre_std_m:
@@ -374,7 +462,62 @@ def register_image(
     else:
         raise ValueError(f"build.register.matching {cfg.matching!r} must be global or retrieval")
     rec["num_matches"] = stats["after_ratio"]
-    return solve_pose(rec, kp, q, pids, index, cfg, metric=metric, ground_z=ground_z, keep=keep)
+    return solve_pose(rec, kp, q, pids, index, cfg, metric=metric, ground_z=ground_z, keep=keep, desc=desc)
+
+
+def _pnp(pts2d: np.ndarray, pts3d: np.ndarray, w: int, h: int, cfg: RegisterConfig):
+    """PnP-RANSAC with unknown focal (pp at the centre): (pose, focal px, inlier mask (K,)) or None."""
+    camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", 1.2 * max(w, h), w, h)
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.estimate_focal_length = True
+    est.ransac.max_error = 12.0 if cfg.naive else cfg.max_error_px
+    est.ransac.random_seed = 0
+    est.ransac.max_num_trials = 10000
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = True
+    out = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
+    if out is None:
+        return None
+    pose = Pose(np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation))
+    return pose, float(camera.focal_length), np.asarray(out["inlier_mask"], bool)
+
+
+def _guided(
+    kp: np.ndarray,
+    desc: np.ndarray,
+    q: np.ndarray,
+    pids: np.ndarray,
+    solution: tuple,
+    index: PointIndex,
+    cfg: RegisterConfig,
+    w: int,
+    h: int,
+) -> tuple[np.ndarray, np.ndarray, tuple, list[dict]]:
+    """Rounds of guided matching around a PnP solution; each round is kept only if it adds PnP inliers.
+
+    The new correspondences are the guided matches plus the previous inliers (one feature per point and one
+    point per feature). Returns the correspondences, the solution and the per-round stats.
+    """
+    rounds = []
+    for _ in range(cfg.guided_rounds):
+        pose, focal, mask = solution
+        gq, gp, st = index.guided_match(
+            kp, desc, pose, (focal, w / 2.0, h / 2.0), (w, h),
+            radius_px=cfg.guided_radius_px, ratio=cfg.guided_ratio, max_distance=cfg.guided_max_distance,
+        )  # fmt: skip
+        cq, cp = np.r_[q[mask], gq], np.r_[pids[mask], gp]
+        _, first = np.unique(cp, return_index=True)
+        cq, cp = cq[np.sort(first)], cp[np.sort(first)]
+        _, first = np.unique(cq, return_index=True)
+        cq, cp = cq[np.sort(first)], cp[np.sort(first)]
+        st["correspondences"] = int(len(cq))
+        new = _pnp(kp[cq], np.array([index.xyz[p] for p in cp]), w, h, cfg) if len(cq) >= 6 else None
+        st["inliers"] = int(new[2].sum()) if new is not None else 0
+        rounds.append(st)
+        if new is None or new[2].sum() <= mask.sum():
+            break
+        q, pids, solution = cq, cp, new
+    return q, pids, solution, rounds
 
 
 def solve_pose(
@@ -388,40 +531,38 @@ def solve_pose(
     metric: bool,
     ground_z: float,
     keep: dict | None = None,
+    desc: np.ndarray | None = None,
 ) -> dict:
-    """PnP-RANSAC with unknown focal, refinement of (pose, f, cx, cy), and the acceptance rule.
+    """PnP-RANSAC with unknown focal, guided matching, refinement of (pose, f, cx, cy), the acceptance rule.
 
-    kp (N, 2) px; q (K,) feature indices and pids (K,) point3D ids of the 2-D/3-D correspondences; ``rec``
-    (with ``width``, ``height``) is updated and returned.
+    kp (N, 2) px and desc (N, 128) the photo's features (without ``desc`` no guided matching); q (K,) feature
+    indices and pids (K,) point3D ids of the 2-D/3-D correspondences; ``rec`` (with ``width``, ``height``) is
+    updated and returned. The inlier count and ratio the rule judges are those of the direct matches (before
+    guided matching), so that guided matching cannot make a chance pose look supported.
     """
     w, h = rec["width"], rec["height"]
+    q, pids = np.asarray(q, int), np.asarray(pids, int)
     rec["num_correspondences"] = len(q)
     if keep is not None:
-        keep.update(q=np.asarray(q), pid=np.asarray(pids))
+        keep.update(q=q, pid=pids)
     if len(q) < 6:
         rec["failure_reason"] = f"only {len(q)} 2D-3D correspondences (need ≥ 6 for PnP)"
         return rec
-    pts2d = kp[q]
-    pts3d = np.array([index.xyz[p] for p in pids])
-    focal0 = 1.2 * max(w, h)
-    camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", focal0, w, h)
-    est = pycolmap.AbsolutePoseEstimationOptions()
-    est.estimate_focal_length = True
-    est.ransac.max_error = 12.0 if cfg.naive else cfg.max_error_px
-    est.ransac.random_seed = 0
-    est.ransac.max_num_trials = 10000
-    ref = pycolmap.AbsolutePoseRefinementOptions()
-    ref.refine_focal_length = True
-    out = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
-    if out is None:
+    solution = _pnp(kp[q], np.array([index.xyz[p] for p in pids]), w, h, cfg)
+    if solution is None:
         rec["failure_reason"] = f"PnP-RANSAC found no pose from {len(q)} correspondences"
         return rec
-    mask = np.asarray(out["inlier_mask"], bool)
+    direct_inliers, direct_ratio = int(solution[2].sum()), float(solution[2].mean())
+    if desc is not None and not cfg.naive and cfg.guided_rounds and direct_inliers >= cfg.guided_min_inliers:
+        q, pids, solution, rounds = _guided(kp, desc, q, pids, solution, index, cfg, w, h)
+        rec["guided_rounds"] = rounds
+    pose, focal, mask = solution
+    pts2d = kp[q]
+    pts3d = np.array([index.xyz[p] for p in pids])
     if keep is not None:
-        keep.update(inlier_q=np.asarray(q)[mask], inlier_pid=np.asarray(pids)[mask])
-    pose = Pose(np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation))
-    focal, cx, cy = float(camera.focal_length), w / 2.0, h / 2.0
-    centre_std = rot_std = float("nan")
+        keep.update(inlier_q=q[mask], inlier_pid=pids[mask])
+    cx, cy = w / 2.0, h / 2.0
+    centre_std = rot_std = focal_std = float("nan")
     if mask.sum() >= 12:
         # the refinement's covariance feeds the acceptance rule in every mode (the naive pipeline is judged by
         # the same rule); its pose and intrinsics are used only when principal-point refinement is on
@@ -433,8 +574,10 @@ def solve_pose(
         converged = moved < 0.2 * depth and np.median(ref.residuals_px) <= before
         if cfg.refine_principal_point and not cfg.naive and converged:
             pose, focal, cx, cy = ref.pose, ref.focal_px, ref.cx, ref.cy
-        centre_std, rot_std = ref.centre_std_m, ref.rotation_std_deg
+        centre_std, rot_std, focal_std = ref.centre_std_m, ref.rotation_std_deg, ref.focal_std_px
     err = _reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask])
+    depth = pose.transform(pts3d[mask])[:, 2]
+    spread = float(np.subtract(*np.percentile(depth, [90, 10])) / np.median(depth)) if mask.sum() >= 6 else 0.0
     rec.update(
         {
             "qvec_wxyz": pose.qvec_wxyz.tolist(),
@@ -443,11 +586,14 @@ def solve_pose(
             "params": [focal, cx, cy],
             "focal_px": focal,
             "intrinsics_origin": "pnp",
-            "num_inliers": int(mask.sum()),
-            "inlier_ratio": float(mask.mean()),
+            "num_inliers": direct_inliers,
+            "inlier_ratio": direct_ratio,
+            "num_pose_inliers": int(mask.sum()),
             "reproj_rmse_px": float(np.sqrt((err**2).mean())) if len(err) else float("nan"),
             "centre_std_m": centre_std,
             "rotation_std_deg": rot_std,
+            "focal_std_px": focal_std,
+            "depth_spread": spread,
         }
     )
     reasons = acceptance(rec, cfg, metric=metric, ground_z=ground_z)
