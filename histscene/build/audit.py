@@ -169,6 +169,13 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             "registered_pct_of_seeing": 100.0 * len(hist_reg_seeing) / max(len(hist_seeing), 1),
             "errors_enu": _stats(err_h, extent),
             "errors_after_best_sim3": _stats(fit_h, extent),
+            "by_kind": {
+                k: {
+                    "images": int(sum(kind[i] == k for i in hist_seeing)),
+                    "registered": int(sum(kind[i] == k for i in hist_reg_seeing)),
+                }
+                for k in dict.fromkeys(kind[i] for i in hist_seeing)
+            },
             "false_registrations": {
                 "threshold": {"rotation_deg": FALSE_REGISTRATION[0], "centre_m": FALSE_REGISTRATION[1]},
                 "count": len(false_reg),
@@ -206,6 +213,16 @@ def format_audit(report: dict) -> str:
                 f"{e['rotation_deg']['p90']:.3f}°, centre median {e['centre_m']['median']:.3f} m / p90 "
                 f"{e['centre_m']['p90']:.3f} m ({e['centre_pct_of_extent']['median']:.2f} % of the "
                 f"{report['scene_extent_m']:.0f} m extent)"
+            )
+    if h.get("by_kind"):
+        parts = ", ".join(f"{k} {v['registered']}/{v['images']}" for k, v in h["by_kind"].items())
+        lines.append(f"  historic by view kind   : {parts}")
+    for label, key in (("contemporary", c), ("historic", h)):
+        e = key.get("errors_after_best_sim3", {})
+        if e.get("n"):
+            lines.append(
+                f"  {label:<12} after Sim3: rotation median {e['rotation_deg']['median']:.3f}°, centre median "
+                f"{e['centre_m']['median']:.3f} m (model fitted onto the truth: registration error alone)"
             )
     r = report.get("alignment_residual_m") or {}
     if r:
