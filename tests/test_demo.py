@@ -286,7 +286,7 @@ def test_scene_json_round_trip(tiny):
 
 def test_distractor_chains_turn_away_step_by_step():
     """Default-style distractors: a walker's turn view sees the monument's edge, the next steps do not, and
-    consecutive views stand 1-2 m apart and turn further away (so they overlap and SfM can place them)."""
+    consecutive views stand 1.5-3 m apart and turn further away (so they overlap and SfM can place them)."""
     scene = build_scene(0)
     preset = dataclasses.replace(
         get_preset("tiny"), n_contemporary=20, distractor_fraction=0.2, distractor_chain=2, ring_arc_deg=(0, 360)
@@ -304,7 +304,7 @@ def test_distractor_chains_turn_away_step_by_step():
         assert fractions[0] >= 0.02 and fractions[1] == 0 and fractions[2] == 0
         centres = np.stack([s.pose.centre for s in chain])
         steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
-        assert (steps > 0.9).all() and (steps < 2.1).all()
+        assert (steps > 1.4).all() and (steps < 3.1).all()
         # the angle between the optical axis (horizontal part) and the direction to the monument grows
         away = []
         for s in chain:

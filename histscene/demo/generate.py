@@ -56,7 +56,7 @@ class DemoPreset:
     # overlap their neighbours (an isolated view of an unseen facade cannot be placed by any SfM); 0: isolated
     # distractor views facing away, which no SfM can register
     distractor_chain: int = 2
-    turn_offsets_deg: tuple[float, ...] = (38.0, 72.0, 104.0)  # heading away from the monument per chain member
+    turn_offsets_deg: tuple[float, ...] = (38.0, 70.0, 95.0)  # heading away from the monument per chain member
     street_fraction: float = 0.25  # of the other contemporary views: along the streets rather than the square
     ring_radius_m: tuple[float, float] = (14.0, 36.0)  # square views: distance from the monument centre
     ring_arc_deg: tuple[float, float] = (0.0, 360.0)  # square views: bearings covered (ENU angle from east, CCW)
@@ -189,8 +189,9 @@ def _lone_distractor(rng, scene: DemoScene, preset: DemoPreset, k: np.ndarray) -
 def _distractor_chain(rng, scene: DemoScene, preset: DemoPreset, members: int) -> list[tuple]:
     """A walker turning away from the monument: (kind, pose, K, size) of one turn view and ``members`` distractors.
 
-    The turn view sees the monument's edge; each distractor stands 1-2 m further on and is turned further away
-    (``turn_offsets_deg``), so that consecutive views overlap and share triangulable facade points.
+    The turn view sees the monument's edge; for each distractor the walker turns further away
+    (``turn_offsets_deg``) and walks 1.5-3 m the way it now looks, so that consecutive views overlap and share
+    triangulable facade points.
     """
     w, h = preset.contemporary_size
     ep = "contemporary"
@@ -204,14 +205,14 @@ def _distractor_chain(rng, scene: DemoScene, preset: DemoPreset, members: int) -
             c0 = _street_position(rng, scene, ep, int(rng.integers(4)), (40.0, 80.0), preset.camera_height_m)
         to_monument = np.arctan2(-c0[1], -c0[0])
         side = rng.choice([-1.0, 1.0])
-        walk = np.array([np.cos(to_monument + side * np.pi / 2), np.sin(to_monument + side * np.pi / 2), 0.0])
         views, ok, c = [], True, c0
         for j in range(members + 1):
-            c = c + walk * (rng.uniform(1.0, 2.0) if j else 0.0)  # one step of 1-2 m per view
-            if j and not _free(scene, ep, c[:2]):
-                ok = False
-                break
             heading = to_monument + side * (offsets[j] + np.radians(rng.uniform(-4, 4)))
+            if j:  # turn, then walk 1.5-3 m the way one now looks
+                c = c + rng.uniform(1.5, 3.0) * np.array([np.cos(heading), np.sin(heading), 0.0])
+                if not _free(scene, ep, c[:2]):
+                    ok = False
+                    break
             k = _k(rng.uniform(*preset.contemporary_hfov_deg), w, h)
             tilt = rng.uniform(0.0, 0.12) if j == 0 else rng.uniform(-0.1, 0.1)
             pose = look_at_cam_from_world(c, c + np.array([np.cos(heading), np.sin(heading), tilt]))
