@@ -97,6 +97,7 @@ PRESETS: dict[str, DemoPreset] = {
         street_fraction=0.0,
         distractor_fraction=0.17,
         distractor_chain=0,  # isolated distractors: the tests' reference figures (FEATURES.md) are on these
+        historic_process=HistoricProcess(contrast=(0.55, 0.85)),  # milder fading, so most tiny views register
     ),
 }
 

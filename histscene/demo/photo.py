@@ -25,7 +25,7 @@ class ContemporaryProcess:
 class HistoricProcess:
     sepia_probability: float = 0.5  # else plain greyscale (silver gelatin)
     blur_sigma_px: tuple[float, float] = (0.4, 1.1)  # lens softness / focus error, px at the stored size
-    contrast: tuple[float, float] = (0.55, 0.85)  # tone-curve slope around mid-grey (faded prints)
+    contrast: tuple[float, float] = (0.4, 0.7)  # tone-curve slope around mid-grey (faded prints; REGISTRATION.md)
     gamma: tuple[float, float] = (0.8, 1.3)  # tone-curve exponent
     black_level: tuple[float, float] = (0.02, 0.1)  # lifted blacks of faded prints, fraction of white
     grain_sigma: tuple[float, float] = (0.012, 0.035)  # film grain std, fraction of white
