@@ -111,9 +111,7 @@ class RegisterConfig:
     pp_prior_frac: float = 0.05  # one-sigma prior of the principal point around the centre, × image size
     max_centre_std_m: float = 1.0  # acceptance rule: camera-centre standard deviation from the refinement (metric)
     max_rotation_std_deg: float = 1.0  # acceptance rule: rotation standard deviation from the refinement
-    # acceptance rule: (p90 - p10) / median of the inliers' depths; below it an unknown-focal pose is a dolly zoom
-    # away from others that fit as well (the covariance, blind to SfM point error, misses it; REGISTRATION.md)
-    min_depth_spread: float = 0.05
+    min_depth_spread: float = 0.05  # acceptance rule: (p90 - p10) / median inlier depth; below: focal ~ distance
     max_height_m: float = 120.0  # acceptance rule: camera height above the scene's ground (ENU z)
     min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
