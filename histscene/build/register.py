@@ -749,7 +749,8 @@ def method_description(cfg: RegisterConfig) -> str:
         "global": "one index of all model observations",
         "retrieval": f"retrieval of {cfg.retrieval_top_k} frames, pairwise matching + F-RANSAC",
     }.get(cfg.matching, cfg.matching)
-    return f"SIFT ({cfg.preprocess}) -> {match} -> PnP-RANSAC + refinement"
+    guided = f" -> guided matching ({cfg.guided_radius_px:g} px)" if cfg.guided_rounds else ""
+    return f"SIFT ({cfg.preprocess}) -> {match} -> PnP-RANSAC{guided} + refinement"
 
 
 def _save_keep(path, keep: dict) -> None:
@@ -866,6 +867,11 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "naive": cfg.naive,
         "through_historic": n_propagated,
         "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,
+        "median_pose_inliers_after_guided_matching": (
+            float(np.median([r.get("num_pose_inliers", 0) for r in records.values() if r["status"] == "registered"]))
+            if n_reg
+            else 0.0
+        ),
     }
     write_json(layout.registration_report, summary)
     log.info(f"register: {n_reg}/{len(table)} historic images registered ({refused} refused by the acceptance rule)")
