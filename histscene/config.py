@@ -66,6 +66,17 @@ class ReconstructConfig:
     num_threads: int = -1  # -1: all cores
     seed: int = 0  # COLMAP random seed, for deterministic mapping
     camera_model: str = "SIMPLE_RADIAL"  # per-image camera model for contemporary images
+    mapper: str = "auto"  # auto | incremental | known_poses (GPS + heading poses refined; auto: pano ids + headings)
+    reuse_matches: bool = False  # keep a matched sfm/database.db of the same images (skip extraction/matching)
+    known_pose_height_m: float = 2.5  # known poses: camera height above the origin (car / tripod ~2.5 m)
+    known_pose_initial_angle_deg: float = 8.0  # first triangulation's angular tolerance (GPS is metres off)
+    known_pose_rounds: int = 8  # BA + filter + retriangulate rounds, tolerance down to 2° / 4 px (4: 156 frames)
+    known_pose_min_tri_angle_deg: float = 1.5  # known poses: points seen under a smaller angle are dropped
+    known_pose_min_matches: int = 12  # known poses: verified inliers for a pair to count (rig preset's value)
+    known_pose_pnp_min_inliers: int = 15  # known poses: PnP inliers for a frame without heading (rig preset)
+    known_pose_pnp_max_offset_m: float = 3.0  # a PnP-registered frame must lie this close to its panorama
+    known_pose_min_frame_points: int = 15  # known poses: a rig frame needs this many observations to stay
+    known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
 
 
 @dataclass(kw_only=True)

@@ -25,6 +25,7 @@ import pandas as pd
 import pycolmap
 
 from histscene.build.ingest import read_manifest
+from histscene.build.known_poses import can_use_known_poses, reconstruct_known_poses
 from histscene.build.rigs import (
     duplicate_primary,
     focal_from_rotation,
@@ -318,6 +319,47 @@ def largest_model(models: dict) -> pycolmap.Reconstruction | None:
     return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
+def _database_matches_images(database: Path, names: list[str]) -> bool:
+    """True when ``database`` exists and holds exactly the images ``names`` (a matched database to reuse)."""
+    if not database.exists():
+        return False
+    db = pycolmap.Database.open(database)
+    try:
+        have = {im.name for im in db.read_all_images()}
+        matched = db.num_verified_image_pairs() > 0
+    finally:
+        db.close()
+    if have != set(names):
+        log.warning(f"reconstruct: {database} holds other images than the manifest: extracting afresh")
+        return False
+    return matched
+
+
+def _map_incremental(database, layout, manifest, origin, cfg, rigs, n_priors, tmp: Path):
+    """COLMAP's incremental mapper: (models by index, mapper preset used, None)."""
+    log.info("reconstruct: incremental mapping")
+    out = tmp / "models"
+    out.mkdir()
+    options = mapping_options(cfg.seed, cfg.num_threads)
+    preset = cfg.mapper_preset if cfg.mapper_preset != "auto" else ("rig" if rigs.get("rigs") else "default")
+    apply_mapper_preset(options, preset)
+    if n_priors >= 3:
+        options.use_prior_position = True
+        options.use_robust_loss_on_prior_position = True  # GPS outliers must not bend the model
+    return pycolmap.incremental_mapping(database, layout.dir, out, options=options), preset, None
+
+
+def _map_known_poses(database, layout, manifest, origin, cfg, rigs, n_priors, tmp: Path):
+    """Poses from GPS + heading, refined (known_poses.py): ({0: model}, "known_poses", diagnostics)."""
+    log.info("reconstruct: known-pose mapping (GPS + headings)")
+    model, diag = reconstruct_known_poses(database, manifest, origin, cfg)
+    return {0: model}, "known_poses", diag
+
+
+# reconstruction back-ends (``build.reconstruct.mapper``; ``auto`` picks known_poses for georeferenced panoramas)
+MAPPERS = {"incremental": _map_incremental, "known_poses": _map_known_poses}
+
+
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     cfg = scene.build.reconstruct
     manifest = read_manifest(layout, "contemporary")
@@ -328,64 +370,70 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     times: dict[str, float] = {}
     pycolmap.set_random_seed(cfg.seed)
 
+    mapper = cfg.mapper
+    if mapper == "auto":
+        mapper = "known_poses" if can_use_known_poses(manifest) else "incremental"
+    if mapper not in MAPPERS:
+        raise ValueError(f"build.reconstruct.mapper {cfg.mapper!r} must be auto or one of {sorted(MAPPERS)}")
+    reuse = cfg.reuse_matches and _database_matches_images(layout.database, names)
     # A database left by an interrupted run may hold half of the features: start it afresh.
-    if layout.database.exists():
+    if layout.database.exists() and not reuse:
         layout.database.unlink()
     t0 = time.perf_counter()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
-    log.info(f"reconstruct: SIFT on {len(names)} images (≤ {cfg.max_num_features} features, ≤ {cfg.max_image_size} px)")
+    origin = (scene.origin.lat, scene.origin.lon, scene.origin.alt)
     with tempfile.TemporaryDirectory(dir=layout.sfm_dir) as tmp:
         tmp_db = Path(tmp) / "database.db"
-        pycolmap.extract_features(
-            tmp_db,
-            layout.dir,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.PER_IMAGE,
-            reader_options=reader,
-            extraction_options=extraction_options(
-                max_image_size=cfg.max_image_size, max_num_features=cfg.max_num_features
-            ),
-        )
+        if reuse:
+            log.info(f"reconstruct: reusing the matched {layout.database} (reuse_matches)")
+            shutil.copy2(layout.database, tmp_db)
+        else:
+            log.info(
+                f"reconstruct: SIFT on {len(names)} images (≤ {cfg.max_num_features} features, "
+                f"≤ {cfg.max_image_size} px)"
+            )
+            pycolmap.extract_features(
+                tmp_db,
+                layout.dir,
+                image_names=names,
+                camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                reader_options=reader,
+                extraction_options=extraction_options(
+                    max_image_size=cfg.max_image_size, max_num_features=cfg.max_num_features
+                ),
+            )
         n_focal = _set_focal_priors(tmp_db, manifest)
-        origin = (scene.origin.lat, scene.origin.lon, scene.origin.alt)
-        n_priors = _write_position_priors(tmp_db, manifest, origin, cfg) if cfg.pose_priors else 0
+        n_priors = _write_position_priors(tmp_db, manifest, origin, cfg) if cfg.pose_priors and not reuse else 0
         times["extract_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         method, pairs = choose_pairs(manifest, names, cfg, origin)
-        with atomic_path(layout.pairs) as p:
-            p.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
-        log.info(f"reconstruct: matching {len(pairs)} pairs ({method})")
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = cfg.num_threads
-        matching.sift.max_ratio = cfg.pano_match_max_ratio if method == "pano" else cfg.match_max_ratio
-        pairing = pycolmap.ImportedPairingOptions()
-        pairing.match_list_path = str(layout.pairs)
-        pycolmap.match_image_pairs(tmp_db, matching_options=matching, pairing_options=pairing)
+        if not reuse:
+            with atomic_path(layout.pairs) as p:
+                p.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
+            log.info(f"reconstruct: matching {len(pairs)} pairs ({method})")
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.num_threads = cfg.num_threads
+            matching.sift.max_ratio = cfg.pano_match_max_ratio if method == "pano" else cfg.match_max_ratio
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(layout.pairs)
+            pycolmap.match_image_pairs(tmp_db, matching_options=matching, pairing_options=pairing)
         times["match_s"] = time.perf_counter() - t0
         pano_focal = {}
-        if cfg.focal_from_panoramas and method == "pano":
+        panoramic = method == "pano" or mapper == "known_poses"  # known poses need rigs and a focal length
+        if cfg.focal_from_panoramas and panoramic:
             pano_focal = _panorama_focal_priors(tmp_db, manifest)
             log.info(f"reconstruct: focal self-calibration from panoramas: {pano_focal}")
         rigs = {}
-        if cfg.pano_rigs and method == "pano":
+        if (cfg.pano_rigs and method == "pano") or mapper == "known_poses":
             headings = missing_headings(tmp_db, manifest) if cfg.estimate_missing_headings else {}
             rigs = write_pano_rigs(tmp_db, manifest, headings)
             rigs["headings_from_homographies"] = len(headings)
             log.info(f"reconstruct: panoramas as camera rigs: {rigs}")
 
         t0 = time.perf_counter()
-        log.info("reconstruct: incremental mapping")
-        out = Path(tmp) / "models"
-        out.mkdir()
-        options = mapping_options(cfg.seed, cfg.num_threads)
-        preset = cfg.mapper_preset if cfg.mapper_preset != "auto" else ("rig" if rigs.get("rigs") else "default")
-        apply_mapper_preset(options, preset)
-        if n_priors >= 3:
-            options.use_prior_position = True
-            options.use_robust_loss_on_prior_position = True  # GPS outliers must not bend the model
-        models = pycolmap.incremental_mapping(tmp_db, layout.dir, out, options=options)
+        models, preset, known = MAPPERS[mapper](tmp_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp))
         times["map_s"] = time.perf_counter() - t0
         model = largest_model(models)
         if model is None or model.num_reg_images() < 2:
@@ -420,6 +468,9 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "images_with_position_prior": n_priors,
         "rigs": rigs,
         "mapper_preset": preset,
+        "mapper": mapper,
+        "reused_matches": reuse,
+        "known_poses": known,
         "seconds": {k: round(v, 2) for k, v in times.items()},
     }
     write_json(layout.reconstruct_report, summary)
