@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import resource
 import time
@@ -98,7 +99,7 @@ def write_demo_truth_model(layout: SceneLayout, preset: str, num_points: int = 3
 
     rows = generate(layout=layout, origin=(46.5197, 6.6323, 495.0), preset_name=preset, roles=("contemporary",))
     truth = pd.read_parquet(layout.truth_cameras)
-    truth = truth[truth.role == "contemporary"].set_index("image_id")
+    truth = truth[truth.role == "contemporary"].set_index("image_id").sort_index()  # order fixes the points
     demo = load_scene(layout.truth_scene)
     rec = pycolmap.Reconstruction()
     for i, row in enumerate(rows[rows.role == "contemporary"].itertuples(), start=1):
@@ -199,9 +200,18 @@ def main() -> None:
         "scene": args.scene,
         "preset": args.preset,
         "steps": cfg.steps,
-        "machine": f"{platform.machine()} {platform.processor()}, 2 CPU cores SHARED with other jobs, niced",
+        "machine": f"{platform.machine()} {platform.processor()}, 2 CPU cores SHARED with other jobs, niced "
+        f"(load average at the end {os.getloadavg()[0]:.1f}: timings are pessimistic)",
+        "box_mode": cfg.box_mode,
+        "background": cfg.background,
+        "box_enu_m": report["box_enu_m"],
+        "resolution_voxels": report["resolution_voxels"],
+        "heldout_images": report["num_heldout_images"],  # the final PSNR/SSIM: all of them
+        "curve_images": min(cfg.eval_max_images, report["num_heldout_images"]),  # the curve: the first few
         "heldout_psnr_db": report["heldout"]["psnr_db"],
         "heldout_ssim": report["heldout"]["ssim"],
+        # after fitting each held-out photo's per-channel gain (exposure / white balance; 3 numbers per image)
+        "heldout_psnr_gain_fitted_db": report["heldout"].get("psnr_gain_fitted_db"),
         "train_minutes": report["train_minutes"],
         "wall_minutes_incl_eval_and_cache": wall / 60,
         "peak_rss_mib": peak_mib,

@@ -74,6 +74,116 @@ def test_scene_box_is_robust_and_refuses_too_few_points():
         scene_box(pts[:5], cfg, "model.bin")
 
 
+def _ring_cameras(n: int, radius: float, target, away: int = 0):
+    """Centres (n, 3) on a horizontal ring at 1.7 m and unit optical axes towards ``target`` (the first
+    ``away`` of them facing outwards instead, like street photos of something else)."""
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    centres = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.full(n, 1.7)], 1)
+    axes = np.asarray(target, float) - centres
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    axes[:away] *= -1
+    return centres, axes
+
+
+def test_landmark_box_frames_what_the_cameras_look_at():
+    rng = np.random.default_rng(1)
+    landmark = rng.uniform([-4, -2, 0], [4, 2, 10], size=(400, 3))  # the monument: 8 x 4 x 10 m
+    facades = rng.uniform([-80, -80, 0], [80, 80, 15], size=(600, 3))  # the rest of the town
+    pts = np.concatenate([landmark, facades])
+    centres, axes = _ring_cameras(24, 25.0, (0, 0, 5), away=4)
+    cfg = dataclasses.replace(get_preset("cpu"), box_mode="landmark")
+    lo, hi = scene_box(pts, cfg, "test", centres, axes)
+    # the landmark inside, the box far smaller than the town's (a few facade points near the axes may count)
+    assert (lo < landmark.min(0) + 1.0).all() and (hi > landmark.max(0) - 1.0).all()
+    assert (hi - lo).max() < 30
+    lo_all, hi_all = scene_box(pts, dataclasses.replace(cfg, box_mode="points"), "test", centres, axes)
+    assert (hi_all - lo_all).max() > 120  # the old behaviour: every point counts
+    # no cameras: every point counts; an unknown mode names the field
+    np.testing.assert_allclose(scene_box(pts, cfg, "test")[0], lo_all)
+    with pytest.raises(ValueError, match="box_mode"):
+        scene_box(pts, dataclasses.replace(cfg, box_mode="sphere"), "test")
+
+
+def test_ground_background_has_parallax_and_keeps_the_sky():
+    from histscene.neural.model import BACKGROUNDS
+
+    cfg = dataclasses.replace(get_preset("tiny"), background="envmap_ground", ground_cells=64)
+    bg = BACKGROUNDS[cfg.background](cfg)
+    bg.set_ground(-1.0, [-10.0, -10.0], [10.0, 10.0])
+    with torch.no_grad():  # texture: a ramp along x (logits), so the colour tells where the ray hit
+        bg.texture.copy_(torch.linspace(-3, 3, 64).view(1, 1, 1, 64).expand(1, 3, 64, 64))
+        bg.env.map.fill_(2.0)
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0, -1.0], [1.0, 0.0, -1.0], [0.0, 0.0, 1.0]]), dim=-1)
+    o = torch.tensor([[-5.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    with torch.no_grad():
+        c = bg(d, o)
+    # the same direction from two origins: the plane z = -1 is hit at x = -4 and x = 4
+    expect = torch.sigmoid(torch.tensor([-4.0, 4.0]) / 10 * 3)
+    np.testing.assert_allclose(c[:2, 0].numpy(), expect.numpy(), atol=0.02)
+    np.testing.assert_allclose(c[2].numpy(), torch.sigmoid(torch.tensor(2.0)).repeat(3).numpy(), atol=1e-6)
+    far = bg(d[:1], torch.tensor([[30.0, 0.0, 0.0]]))  # hit outside the ground rectangle: the env map
+    np.testing.assert_allclose(far.detach().numpy(), torch.sigmoid(torch.tensor(2.0)).repeat(3)[None], atol=1e-6)
+
+
+def test_room_background_puts_walls_and_floor_where_the_rays_leave_it():
+    from histscene.neural.model import BACKGROUNDS
+
+    cfg = dataclasses.replace(get_preset("tiny"), background="room", ground_cells=16, wall_cells=8)
+    bg = BACKGROUNDS[cfg.background](cfg)
+    bg.set_ground(0.0, [-10.0, -20.0], [10.0, 20.0], top=5.0)
+    with torch.no_grad():  # one flat logit per face: floor 0, walls x-min 1, x-max 2, y-min 3, y-max 4
+        bg.texture.fill_(0.0)
+        for k in range(4):
+            bg.walls[k].fill_(k + 1.0)
+        bg.env.map.fill_(-3.0)
+    d = torch.nn.functional.normalize(
+        torch.tensor([[0.1, 0, -1.0], [-1.0, 0, 0.05], [1.0, 0, 0.05], [0, -1.0, 0.05], [0, 1.0, 0.05], [0, 0, 1.0]]),
+        dim=-1,
+    )
+    o = torch.tensor([[3.0, 2.0, 1.7]]).expand(len(d), 3)
+    with torch.no_grad():
+        c = bg(d, o)[:, 0]
+    expect = torch.sigmoid(torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0, -3.0]))
+    np.testing.assert_allclose(c.numpy(), expect.numpy(), atol=1e-5)
+    # a ray from outside that misses the room sees the env map
+    miss = bg(d[2:3], torch.tensor([[50.0, 0.0, 1.0]]))[0, 0].detach()
+    assert abs(float(miss) - float(expect[-1])) < 1e-5
+
+
+def test_colour_gain_scales_a_training_view_and_is_fitted_on_heldout_ones():
+    from histscene.neural.model import TensoRF
+    from histscene.neural.train import fit_gain
+
+    cfg = dataclasses.replace(get_preset("tiny"), colour_gain=True)
+    model = TensoRF(cfg, [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [8, 8, 8], num_images=3)
+    with torch.no_grad():
+        model.log_gain[1] = torch.log(torch.tensor([0.5, 0.8, 0.9]))
+        model.log_gain[2] = -model.log_gain[1]  # zero-mean gains: image 1 is 0.5 / 0.8 / 0.9 x the mean
+        model.background.map.fill_(0.5)  # a grey background: sigmoid -> 0.62
+    o = torch.tensor([[0.0, 0.0, 5.0]]).expand(4, 3)
+    d = torch.nn.functional.normalize(torch.tensor([[0.0, 0.3, -1.0]]).expand(4, 3), dim=-1)
+    with torch.no_grad():
+        plain = model.render_rays(o, d)["rgb"]
+        gained = model.render_rays(o, d, image_idx=torch.ones(4, dtype=torch.long))["rgb"]
+    np.testing.assert_allclose(gained.numpy(), (plain * torch.tensor([0.5, 0.8, 0.9])).numpy(), rtol=1e-5)
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.1, 0.9, size=(6, 5, 3)).astype(np.float32)
+    np.testing.assert_allclose(fit_gain(img, img * np.float32([0.7, 1.0, 1.1])), img * [0.7, 1.0, 1.1], rtol=1e-5)
+
+
+def test_view_snap_draws_cameras_that_photographed_the_point():
+    from histscene.neural.rays import _pick_cameras
+
+    centres, axes = _ring_cameras(12, 20.0, (0, 0, 1.7), away=6)  # half of them face away from the centre
+    pts = torch.zeros(50, 3) + torch.tensor([0.0, 0.0, 1.7])
+    g = torch.Generator().manual_seed(0)
+    ct, at = torch.as_tensor(centres, dtype=torch.float32), torch.as_tensor(axes, dtype=torch.float32)
+    pick = _pick_cameras(pts, ct, at, 30.0, g)
+    assert (pick >= 6).all() and len(set(pick.tolist())) > 2  # only the facing ones, and not always the same
+    anywhere = _pick_cameras(pts, ct, None, 30.0, g)
+    assert (anywhere < 6).any()
+
+
 def test_missing_image_is_a_clear_error(tmp_path):
     layout = SceneLayout.of("gone", tmp_path)
     synthetic.write_scene(layout, num_images=4, width=16, height=12, num_points=100)

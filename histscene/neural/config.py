@@ -35,6 +35,14 @@ class RayCacheConfig:
     normal_offset_voxels: float = (
         2.0  # "view" mode: normals this far in front of the surface (measured: 36 deg vs 50 at 0)
     )
+    # "view" snap: the camera of each point is drawn among those that see it within this angle of their
+    # optical axis (~the image half-diagonal of a phone); None: among all cameras, the earlier behaviour (a
+    # camera that never looked there sees floaters the training never had to clear)
+    snap_view_cone_deg: float | None = 30.0
+    # "view" snap: how normals are measured (histscene.neural.rays.NORMAL_MODES): "gradient" -grad sigma
+    # in front of the surface; "depth" the cross product of 4 neighbouring surface hits from the same camera
+    normal_mode: str = "gradient"
+    normal_stencil_voxels: float = 3.0  # "depth": the 4 neighbouring rays pass this far beside the point
     normal_jitter_voxels: float = 0.5  # normals: gradient averaged over 8 jittered positions this far apart
     samples_per_ray: int = 20  # IFFNeRF: 20 samples centred on the point when rendering a ray's colour
     segment_voxels: float = 4.0  # length of that marched segment, in voxels of the final grid
@@ -49,6 +57,21 @@ class TensorfConfig:
     # --- data
     max_image_size: int = 800  # px, long side the training images are downscaled to (TensoRF Blender: 800)
     holdout_every: int = 8  # every 8th contemporary image (by name) is held out: the LLFF/mip-NeRF convention
+    # which sparse points bound the box (histscene.neural.data.BOX_MODES): "landmark" those near the cameras'
+    # optical axes (street photos frame the landmark; all points gave a 133 m box, ~1 m voxels, on the demo),
+    # "points" all of them (the earlier behaviour, for object-centric captures)
+    box_mode: str = "landmark"
+    # "landmark": points within this many times the cameras' median distance to where their axes converge
+    landmark_radius: float = 1.0
+    landmark_cone_deg: float = 20.0  # "landmark": a point counts for a camera within this angle of its axis
+    landmark_score_percentile: float = 50.0  # "landmark": keep points scoring at least this percentile
+    # "landmark": margin per side; the looked-at points thin out at the landmark's top and base (demo: the
+    # 98th z percentile is 15.8 m on a 21.5 m gate), so it is wider than box_margin
+    landmark_margin: float = 0.25
+    # "landmark": margin above it: cameras on the street see the top at grazing angles and few points land
+    # there (demo: 98th z percentile 14.5 m; the attic ends at 18 m, its sculpture at 21.5 m; at 0.25 the box
+    # cut the attic, whose remaining slab was fitted as fog, with 17 % of the cache normals flipped)
+    landmark_margin_top: float = 0.5
     box_percentiles: tuple[float, float] = (2.0, 98.0)  # robust scene box from the sparse points, per axis
     box_margin: float = 0.10  # box grown by this share of its size on each side (SfM points are sparse)
     min_points: int = 20  # fewer sparse points than this cannot define a box: a clear error
@@ -75,7 +98,21 @@ class TensorfConfig:
     # --- background for rays leaving the box (street scenes are not object-centric)
     background: str = "envmap"  # a key of histscene.neural.model.BACKGROUNDS
     envmap_height: int = 64  # equirectangular env map rows (width = 2x); the sky / far facades
+    # "envmap_ground" / "room": the ground plane's texture cells on its longer side (~0.3 m on the demo's ~150 m)
+    ground_cells: int = 512
+    wall_cells: int = 128  # "room": wall texture cells up each wall (~0.15 m on the demo's ~19 m walls)
+    # "envmap_ground" / "room": the ground's (x, y) extent and the room's walls: per-axis percentiles of all
+    # sparse points, no margin; the walls stand where the facade points are (the 2-98 box grown by 10 %
+    # put them ~20 m behind the demo square's facades, the street points pull the extreme percentiles out)
+    room_percentiles: tuple[float, float] = (5.0, 95.0)
+    room_margin: float = 0.0
+    ground_percentile: float = 5.0  # "envmap_ground": plane height = this percentile of the sparse points' z
     appearance_dim: int = 0  # per-image appearance code fed to the shading MLP (0: off)
+    # per-image RGB gain on the rendered pixel (3 numbers per image): phone shots differ in auto exposure
+    # and white balance (the demo: gain 0.85-1.15, white balance 0.93-1.07), which a shared model can only
+    # average into blur; held-out views render at gain 1
+    colour_gain: bool = False
+    lr_gain: float = 5e-3  # Adam rate of the log gains: ~0.15 in a few hundred steps
     # --- optimisation (TensoRF defaults)
     steps: int = 30_000
     batch_rays: int = 4096
@@ -97,6 +134,10 @@ class TensorfConfig:
     tv_weight_density: float = 0.0
     tv_weight_app: float = 0.0
     # --- bookkeeping
+    # CPU threads for torch during training and the cache (None: torch's default). On 2 cores shared with
+    # other jobs one thread ran a step 9x faster than two (0.16 vs 1.49 s, load average 5: two OpenMP
+    # threads wait on each other when one is descheduled); on an idle machine two are ~1.5x faster
+    cpu_threads: int | None = None
     checkpoint_every: int = 1000  # steps between resume checkpoints
     eval_every: int = 1000  # steps between held-out PSNR measurements (the PSNR-vs-time curve)
     eval_max_images: int = 4  # held-out images rendered at each eval_every (all at the end)
@@ -119,8 +160,9 @@ class TensorfConfig:
     def from_dict(cls, data: dict) -> TensorfConfig:
         data = dict(data)
         data["ray_cache"] = RayCacheConfig(**data.get("ray_cache", {}))
-        for key in ("box_percentiles", "upsample_steps", "alpha_mask_steps"):
-            data[key] = tuple(data[key])
+        for key in ("box_percentiles", "room_percentiles", "upsample_steps", "alpha_mask_steps"):
+            if key in data:  # fields added later are absent from older checkpoints: their defaults apply
+                data[key] = tuple(data[key])
         return cls(**data)
 
 
@@ -167,6 +209,10 @@ PRESETS: dict[str, TensorfConfig] = {
         step_ratio=1.0,  # one voxel per step: half the samples of TensoRF's 0.5 (measured: shading dominates)
         max_samples=128,
         envmap_height=32,
+        # measured on the default demo (docs/NEURAL.md, runs 8 / 10): against envmap without the gain,
+        # +0.3 dB held-out, +0.7 dB gain-fitted, cache 84 % vs 77 % near a surface, normals 66 vs 71 deg
+        background="envmap_ground",
+        colour_gain=True,
         steps=3000,
         batch_rays=512,  # measured ~2 s/step at 1024 rays x 128 samples on 2 shared cores: halved
         # the synthetic scene grew sky-coloured floaters in the empty top of the box without these (measured)
@@ -174,6 +220,7 @@ PRESETS: dict[str, TensorfConfig] = {
         alpha_l1_weight=1e-3,
         alpha_entropy_weight=1e-3,
         reg_start=100,
+        cpu_threads=None,  # torch default (all cores); 1 helps only on a machine shared with other jobs
         checkpoint_every=250,
         eval_every=250,
         eval_max_images=3,

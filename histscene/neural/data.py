@@ -8,6 +8,7 @@ Lens distortion is removed exactly by un-projecting every pixel centre through t
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +44,14 @@ class SceneData:
     test: list[View]
     box_min: np.ndarray  # (3,) ENU metres
     box_max: np.ndarray  # (3,) ENU metres
+    # the flat ground of the "envmap_ground" background: height (ENU m) and (x, y) rectangle lo, hi (2,) m
+    ground_z: float
+    ground_lo: np.ndarray
+    ground_hi: np.ndarray
+    # the "room" background: walls at the (x, y) rectangle room_lo, room_hi (2,) m, ceiling room_top (ENU m)
+    room_lo: np.ndarray
+    room_hi: np.ndarray
+    room_top: float
     fingerprint: str  # hash of the model's image names + camera poses: ties a checkpoint to this scene
     num_images: int  # all model images (the size of the appearance-code table)
 
@@ -69,8 +78,122 @@ def camera_centres(layout: SceneLayout) -> np.ndarray:
     return np.array(out, dtype=np.float64).reshape(-1, 3)
 
 
-def scene_box(points: np.ndarray, cfg: TensorfConfig, where: str) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned box (min, max), each (3,), from sparse points (N, 3) by robust per-axis percentiles."""
+def camera_axes(images) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (M, 3) ENU metres and unit optical axes (M, 3) (camera +z in ENU) of posed model images."""
+    centres, axes = [], []
+    for im in images:
+        rigid = im.cam_from_world()
+        r, t = np.asarray(rigid.rotation.matrix()), np.asarray(rigid.translation)
+        centres.append(-r.T @ t)
+        axes.append(r[2])
+    return np.array(centres, float).reshape(-1, 3), np.array(axes, float).reshape(-1, 3)
+
+
+def _box_from_points(
+    points: np.ndarray, cfg: TensorfConfig, where: str, margin: float | None = None, top: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis percentiles ``cfg.box_percentiles`` of points (N, 3), grown by ``margin`` (default
+    ``cfg.box_margin``) of the size on each side, and upwards (+z) by ``top`` (default ``margin``)."""
+    margin = cfg.box_margin if margin is None else margin
+    top = margin if top is None else top
+    lo, hi = np.percentile(points, cfg.box_percentiles, axis=0)
+    size = hi - lo
+    if not size.max() > 0:
+        raise ValueError(f"{where}: the sparse points are degenerate (box size {size.round(3)} m in ENU)")
+    size = np.maximum(size, 0.05 * size.max())  # a flat point cloud still needs a thick box
+    centre = (lo + hi) / 2
+    half = size / 2 * (1 + 2 * margin)
+    hi = centre + half
+    hi[2] = centre[2] + size[2] / 2 * (1 + 2 * top)
+    return (centre - half).astype(np.float32), hi.astype(np.float32)
+
+
+def _box_all_points(points, centres, axes, cfg, where):
+    """``points`` mode: every sparse point counts (the scene box of object-centric captures)."""
+    return _box_from_points(points, cfg, where)
+
+
+def landmark_scores(points: np.ndarray, centres: np.ndarray, axes: np.ndarray, cone_deg: float) -> np.ndarray:
+    """Per point (N,): how many cameras (centres / unit optical axes (M, 3)) see it within ``cone_deg`` of
+    their optical axis, in front of them (the central part of the image, where a photographer puts the
+    subject)."""
+    cos_max = np.cos(np.radians(cone_deg))
+    score = np.zeros(len(points), np.int64)
+    for c, a in zip(centres, axes, strict=True):
+        v = points - c
+        dist = np.linalg.norm(v, axis=1)
+        score += (v @ a) > cos_max * np.maximum(dist, 1e-9)
+    return score
+
+
+def axes_convergence(centres: np.ndarray, axes: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """The point (3,) nearest to the cameras' optical axes (robust least squares) and the per-camera weights.
+
+    Iteratively reweighted: a camera whose axis passes at distance ``e`` gets weight ``1 / (1 + (e / s)^2)``
+    with ``s`` = 1.5 x the median distance, and 0 when the point lies behind it (photos of something else).
+    """
+    w = np.ones(len(centres))
+    p = centres.mean(0)
+    for _ in range(iterations):
+        proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]  # (M, 3, 3) onto each axis' normal plane
+        a = (w[:, None, None] * proj).sum(0)
+        b = (w[:, None, None] * proj @ centres[:, :, None]).sum(0)[:, 0]
+        if np.linalg.matrix_rank(a) < 3:
+            break
+        p = np.linalg.solve(a, b)
+        v = p - centres
+        along = (v * axes).sum(1)
+        err = np.linalg.norm(v - along[:, None] * axes, axis=1)
+        s = 1.5 * np.median(err) + 1e-9
+        w = np.where(along > 0, 1 / (1 + (err / s) ** 2), 0.0)
+        if not w.any():
+            break
+    return p, w
+
+
+def _box_landmark(points, centres, axes, cfg, where):
+    """``landmark`` mode: the box of the points the cameras look at.
+
+    Street-level photographs frame the landmark. The point where the cameras' optical axes converge is found
+    by robust least squares; points farther from it than ``cfg.landmark_radius`` x the median distance of the
+    cameras facing it are dropped (facades beyond the landmark lie on the same axes). The rest are scored
+    by the number of cameras that see them within ``cfg.landmark_cone_deg`` of their optical axis, and the
+    box is the percentile box of the points scoring at least the ``cfg.landmark_score_percentile``-th
+    percentile. Facades, streets and the ground far from the landmark fall outside; the background model
+    takes them.
+    """
+    if len(centres) < 2:
+        return _box_from_points(points, cfg, where)
+    p, w = axes_convergence(centres, axes)
+    facing = w > 0.5 * w.max()
+    radius = cfg.landmark_radius * float(np.median(np.linalg.norm(centres[facing] - p, axis=1)))
+    near = points[np.linalg.norm(points - p, axis=1) <= radius]
+    score = landmark_scores(near, centres, axes, cfg.landmark_cone_deg) if len(near) else np.zeros(0)
+    keep = near[score >= np.percentile(score, cfg.landmark_score_percentile)] if len(near) else near
+    if len(keep) < cfg.min_points:
+        raise ValueError(
+            f"{where}: only {len(keep)} sparse points lie near the cameras' optical axes; at least "
+            f"{cfg.min_points} are needed (neural preset fields landmark_cone_deg, landmark_score_percentile, "
+            "or box_mode = 'points')"
+        )
+    return _box_from_points(keep, cfg, where, cfg.landmark_margin, cfg.landmark_margin_top)
+
+
+BOX_MODES = {"points": _box_all_points, "landmark": _box_landmark}
+
+
+def scene_box(
+    points: np.ndarray,
+    cfg: TensorfConfig,
+    where: str,
+    centres: np.ndarray | None = None,
+    axes: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box (min, max), each (3,) ENU metres, from sparse points (N, 3) by robust percentiles.
+
+    ``cfg.box_mode`` (``BOX_MODES``) picks which points count: ``points`` all of them, ``landmark`` those near
+    the optical axes of the cameras (``centres``, unit ``axes``, (M, 3) ENU; without cameras: all points).
+    """
     points = np.asarray(points, float).reshape(-1, 3)
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) < cfg.min_points:
@@ -78,14 +201,11 @@ def scene_box(points: np.ndarray, cfg: TensorfConfig, where: str) -> tuple[np.nd
             f"{where}: only {len(points)} sparse 3-D points; at least {cfg.min_points} are needed to bound "
             "the scene box (neural preset field min_points)"
         )
-    lo, hi = np.percentile(points, cfg.box_percentiles, axis=0)
-    size = hi - lo
-    if not size.max() > 0:
-        raise ValueError(f"{where}: the sparse points are degenerate (box size {size.round(3)} m in ENU)")
-    size = np.maximum(size, 0.05 * size.max())  # a flat point cloud still needs a thick box
-    centre = (lo + hi) / 2
-    half = size / 2 * (1 + 2 * cfg.box_margin)
-    return (centre - half).astype(np.float32), (centre + half).astype(np.float32)
+    if cfg.box_mode not in BOX_MODES:
+        raise ValueError(f"unknown neural box_mode {cfg.box_mode!r}; known: {', '.join(BOX_MODES)}")
+    centres = np.zeros((0, 3)) if centres is None else np.asarray(centres, float).reshape(-1, 3)
+    axes = np.zeros((0, 3)) if axes is None else np.asarray(axes, float).reshape(-1, 3)
+    return BOX_MODES[cfg.box_mode](points, centres, axes, cfg, where)
 
 
 def pixel_rays(pose: Pose, dirs_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -137,8 +257,8 @@ def load_scene(layout: SceneLayout, cfg: TensorfConfig) -> SceneData:
     rec = read_model(layout)
     where = str(layout.enu_model_dir)
     points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
-    box_min, box_max = scene_box(points, cfg, where)
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    box_min, box_max = scene_box(points, cfg, where, *camera_axes(images))
     if len(images) < 2:
         raise ValueError(f"{where}: {len(images)} posed image(s); the neural scene needs at least 2")
     folder = layout.images_dir("contemporary")
@@ -157,4 +277,35 @@ def load_scene(layout: SceneLayout, cfg: TensorfConfig) -> SceneData:
     k = max(2, cfg.holdout_every)
     test = [v for i, v in enumerate(views) if i % k == k - 1]
     train = [v for i, v in enumerate(views) if i % k != k - 1]
-    return SceneData(train, test, box_min, box_max, h.hexdigest()[:16], len(views))
+    ground_z, ground_lo, ground_hi, room_lo, room_hi, top = ground_plane(points, cfg)
+    return SceneData(
+        train,
+        test,
+        box_min,
+        box_max,
+        ground_z,
+        ground_lo,
+        ground_hi,
+        room_lo,
+        room_hi,
+        top,
+        h.hexdigest()[:16],
+        len(views),
+    )
+
+
+def ground_plane(points: np.ndarray, cfg: TensorfConfig):
+    """The flat ground and the room of the backgrounds, from sparse points (N, 3), ENU metres.
+
+    Returns ``(z, ground_lo, ground_hi, room_lo, room_hi, room_top)``: the height ``cfg.ground_percentile``
+    of the points' z; the (x, y) rectangle (2,), (2,) of the percentile box of all points (``box_percentiles``
+    grown by ``box_margin``: the ground plane may reach past the facades, they hide it); and the room's
+    walls and ceiling, the ``cfg.room_percentiles`` box grown by ``cfg.room_margin``.
+    """
+    points = np.asarray(points, float).reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1)]
+    lo, hi = _box_from_points(points, cfg, "ground plane")
+    room = dataclasses.replace(cfg, box_percentiles=cfg.room_percentiles)
+    rlo, rhi = _box_from_points(points, room, "room", cfg.room_margin)
+    z = float(np.percentile(points[:, 2], cfg.ground_percentile))
+    return z, lo[:2], hi[:2], rlo[:2], rhi[:2], float(rhi[2])

@@ -57,13 +57,124 @@ class EnvMap(nn.Module):
         h = cfg.envmap_height
         self.map = nn.Parameter(torch.zeros(1, 3, h, 2 * h))
 
-    def forward(self, dirs: torch.Tensor) -> torch.Tensor:
-        """Unit directions (N, 3), ENU -> colours (N, 3) in [0, 1]."""
+    def forward(self, dirs: torch.Tensor, origins: torch.Tensor | None = None) -> torch.Tensor:
+        """Unit directions (N, 3), ENU -> colours (N, 3) in [0, 1] (``origins`` ignored: no parallax)."""
         lon = torch.atan2(dirs[:, 1], dirs[:, 0]) / math.pi  # [-1, 1]
         lat = -torch.asin(dirs[:, 2].clamp(-1, 1)) / (math.pi / 2)  # zenith at the top row
         grid = torch.stack([lon, lat], dim=-1)[None, :, None, :]
         out = F.grid_sample(self.map, grid, mode="bilinear", padding_mode="border", align_corners=True)
         return torch.sigmoid(out[0, :, :, 0].T)
+
+
+class GroundEnvMap(nn.Module):
+    """The env map above the horizon and a flat textured ground plane below it (street scenes).
+
+    A ray going down (``d_z < 0``) meets the plane ``z = ground_z`` (ENU metres); where that hit lies in the
+    ground rectangle ``[ground_lo, ground_hi]`` (x, y metres) its colour is a bilinear lookup in an RGB
+    texture of ``ground_cells`` cells on the longer side, else the env map's. Unlike the env map the ground
+    depends on the ray origin: the pavement seen beside and in front of the cameras, outside a box fitted to
+    the landmark, has parallax that no direction-only model can fit. The plane comes from the sparse points
+    (``set_ground``, stored as buffers in the checkpoint).
+    """
+
+    extent = "ground"  # set_ground gets the box of all sparse points (data.SceneData.ground_lo / _hi)
+
+    def __init__(self, cfg: TensorfConfig):
+        super().__init__()
+        self.env = EnvMap(cfg)
+        n = cfg.ground_cells
+        self.texture = nn.Parameter(torch.zeros(1, 3, n, n))
+        self.register_buffer("ground_z", torch.tensor(0.0))
+        self.register_buffer("ground_lo", torch.tensor([-1.0, -1.0]))
+        self.register_buffer("ground_hi", torch.tensor([1.0, 1.0]))
+
+    @torch.no_grad()
+    def set_ground(self, z: float, lo, hi, top: float | None = None) -> None:
+        """The plane height ``z`` and its (x, y) rectangle ``lo``, ``hi`` (2,), ENU metres (``top`` unused)."""
+        self.ground_z.fill_(float(z))
+        self.ground_lo.copy_(torch.as_tensor(np.asarray(lo, np.float32)[:2]))
+        self.ground_hi.copy_(torch.as_tensor(np.asarray(hi, np.float32)[:2]))
+
+    def forward(self, dirs: torch.Tensor, origins: torch.Tensor | None = None) -> torch.Tensor:
+        """Unit directions (N, 3) and origins (N, 3), ENU -> colours (N, 3) in [0, 1]."""
+        sky = self.env(dirs)
+        if origins is None:
+            return sky
+        down = dirs[:, 2] < -1e-3
+        t = (self.ground_z - origins[:, 2]) / torch.where(down, dirs[:, 2], -torch.ones_like(dirs[:, 2]))
+        hit = origins[:, :2] + t[:, None] * dirs[:, :2]
+        uv = (hit - self.ground_lo) / (self.ground_hi - self.ground_lo) * 2 - 1
+        on = down & (t > 0) & (uv.abs() <= 1).all(-1)
+        if not bool(on.any()):
+            return sky
+        grid = uv[on][None, :, None, :]
+        out = F.grid_sample(self.texture, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        ground = torch.sigmoid(out[0, :, :, 0].T)
+        return sky.index_put((on.nonzero(as_tuple=True)[0],), ground)
+
+
+class RoomBackground(nn.Module):
+    """A textured "room" around the scene: ground, four walls, and the env map as its ceiling (street scenes).
+
+    The room is the ``room_percentiles`` box of all sparse points (``set_ground``: floor at ``ground_z``,
+    walls at the (x, y) rectangle ``[lo, hi]``, up to ``top``, ENU metres). A ray ends where it leaves the room:
+    through the floor it takes the ground texture (``ground_cells`` cells on the longer side), through a wall
+    that wall's texture (``ground_cells`` along it, ``wall_cells`` up it), through the ceiling (or missing
+    the room) the env map. Facades around a square and the pavement seen outside a landmark box then have
+    roughly the right distance, hence parallax between the cameras, which a direction-only env map cannot fit.
+    """
+
+    extent = "room"  # set_ground gets the room_percentiles box (data.SceneData.room_lo / _hi)
+
+    def __init__(self, cfg: TensorfConfig):
+        super().__init__()
+        self.env = EnvMap(cfg)
+        n, m = cfg.ground_cells, cfg.wall_cells
+        self.texture = nn.Parameter(torch.zeros(1, 3, n, n))  # floor: rows y, columns x
+        self.walls = nn.Parameter(torch.zeros(4, 3, m, n))  # x-min, x-max (columns y), y-min, y-max (columns x)
+        self.register_buffer("room_lo", torch.tensor([-1.0, -1.0, 0.0]))
+        self.register_buffer("room_hi", torch.tensor([1.0, 1.0, 1.0]))
+
+    @torch.no_grad()
+    def set_ground(self, z: float, lo, hi, top: float | None = None) -> None:
+        """Floor height ``z``, wall rectangle ``lo``, ``hi`` ((x, y) metres) and ceiling ``top`` (ENU m)."""
+        lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+        top = float(z) + float(max(hi[:2] - lo[:2])) / 4 if top is None else float(top)
+        self.room_lo.copy_(torch.tensor([lo[0], lo[1], float(z)]))
+        self.room_hi.copy_(torch.tensor([hi[0], hi[1], max(top, float(z) + 1.0)]))
+
+    @staticmethod
+    def _lookup(tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        out = F.grid_sample(tex[None], uv.clamp(-1, 1)[None, :, None, :], mode="bilinear", align_corners=True)
+        return torch.sigmoid(out[0, :, :, 0].T)
+
+    def forward(self, dirs: torch.Tensor, origins: torch.Tensor | None = None) -> torch.Tensor:
+        """Unit directions (N, 3) and origins (N, 3), ENU -> colours (N, 3) in [0, 1]."""
+        sky = self.env(dirs)
+        if origins is None:
+            return sky
+        safe = torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
+        t0, t1 = (self.room_lo - origins) / safe, (self.room_hi - origins) / safe
+        t_exit, axis = torch.maximum(t0, t1).min(-1)
+        t_entry = torch.minimum(t0, t1).amax(-1)
+        hit_room = (t_exit > 0) & (t_exit >= t_entry)
+        hit = origins + t_exit[:, None] * dirs
+        rel = (hit - self.room_lo) / (self.room_hi - self.room_lo) * 2 - 1  # [-1, 1] per axis on the room
+        positive = torch.gather(dirs, 1, axis[:, None])[:, 0] > 0
+        out = sky.clone()
+        faces = (
+            (hit_room & (axis == 2) & ~positive, self.texture[0], rel[:, [0, 1]]),  # floor
+            (hit_room & (axis == 0) & ~positive, self.walls[0], rel[:, [1, 2]]),
+            (hit_room & (axis == 0) & positive, self.walls[1], rel[:, [1, 2]]),
+            (hit_room & (axis == 1) & ~positive, self.walls[2], rel[:, [0, 2]]),
+            (hit_room & (axis == 1) & positive, self.walls[3], rel[:, [0, 2]]),
+        )
+        for sel, tex, uv in faces:
+            if bool(sel.any()):
+                idx = sel.nonzero(as_tuple=True)[0]
+                # texture rows run up the wall from the floor (v = -1 at the floor)
+                out = out.index_put((idx,), self._lookup(tex, uv[idx]))
+        return out
 
 
 class BlackBackground(nn.Module):
@@ -72,11 +183,16 @@ class BlackBackground(nn.Module):
     def __init__(self, cfg: TensorfConfig):
         super().__init__()
 
-    def forward(self, dirs: torch.Tensor) -> torch.Tensor:
+    def forward(self, dirs: torch.Tensor, origins: torch.Tensor | None = None) -> torch.Tensor:
         return torch.zeros_like(dirs)
 
 
-BACKGROUNDS: dict[str, type[nn.Module]] = {"envmap": EnvMap, "none": BlackBackground}
+BACKGROUNDS: dict[str, type[nn.Module]] = {
+    "envmap": EnvMap,
+    "envmap_ground": GroundEnvMap,
+    "room": RoomBackground,
+    "none": BlackBackground,
+}
 
 
 class TensoRF(nn.Module):
@@ -113,6 +229,9 @@ class TensoRF(nn.Module):
         if self.codes is not None:
             nn.init.zeros_(self.codes.weight)
         self.background = BACKGROUNDS[cfg.background](cfg)
+        # per-image colour gain (log, per channel), multiplying the whole rendered pixel: auto exposure and
+        # white balance differ between phone shots; unseen views (image_idx None) get gain 1
+        self.log_gain = nn.Parameter(torch.zeros(max(1, num_images), 3)) if cfg.colour_gain else None
 
     # ------------------------------------------------------------------ parameters
     def _factors(self, comps: int, g: torch.Generator):
@@ -132,6 +251,9 @@ class TensoRF(nn.Module):
 
     def background_parameters(self) -> list[nn.Parameter]:
         return list(self.background.parameters())
+
+    def gain_parameters(self) -> list[nn.Parameter]:
+        return [self.log_gain] if self.log_gain is not None else []
 
     @property
     def size_m(self) -> torch.Tensor:
@@ -290,18 +412,24 @@ class TensoRF(nn.Module):
         if len(idx[0]):
             sigma = sigma.index_put(idx, self.density_n(xn[idx]))
         delta = steps[:, None] / self.unit_m * self.cfg.distance_scale
-        alpha = 1 - torch.exp(-sigma * delta)
-        trans = torch.cumprod(torch.cat([torch.ones(b, 1, device=origins.device), 1 - alpha + 1e-10], -1), -1)
-        weights = alpha * trans[:, :-1]
+        tau = sigma * delta  # optical depth of each sample
+        alpha = 1 - torch.exp(-tau)
+        # transmittance before each sample, exp(-sum of the earlier optical depths): the product of the
+        # earlier (1 - alpha) without a concatenated column of ones (a dense copy of the (B, n) samples)
+        cum = torch.cumsum(tau, -1)
+        weights = alpha * torch.exp(-(cum - tau))
         shade_idx = (weights > WEIGHT_THRESHOLD).nonzero(as_tuple=True)
-        rgb = torch.zeros(b, n, 3, device=origins.device)
-        if len(shade_idx[0]):
-            img = image_idx[shade_idx[0]] if image_idx is not None else None
-            rgb = rgb.index_put(shade_idx, self.shade(xn[shade_idx], dirs[shade_idx[0]], img))
         acc = weights.sum(-1)
-        rgb_map = (weights[..., None] * rgb).sum(1)
+        rgb_map = torch.zeros(b, 3, device=origins.device)
+        if len(shade_idx[0]):  # shaded samples only, summed per ray (no dense (B, n, 3) colour tensor)
+            img = image_idx[shade_idx[0]] if image_idx is not None else None
+            col = self.shade(xn[shade_idx], dirs[shade_idx[0]], img)
+            rgb_map = rgb_map.index_add(0, shade_idx[0], weights[shade_idx][:, None] * col)
         if background:
-            rgb_map = rgb_map + (1 - acc)[:, None] * self.background(dirs)
+            rgb_map = rgb_map + (1 - acc)[:, None] * self.background(dirs, origins)
+        if self.log_gain is not None and image_idx is not None:
+            # zero-mean log gains: the scene keeps the mean exposure, which is what an unseen view renders at
+            rgb_map = rgb_map * torch.exp(self.log_gain[image_idx] - self.log_gain.mean(0))
         depth = (weights * t).sum(-1)
         out = {"rgb": rgb_map.clamp(0, 1), "depth": depth, "opacity": acc}
         if with_alpha:

@@ -119,7 +119,7 @@ def _march(model: TensoRF, start: torch.Tensor, dirs: torch.Tensor, length: floa
     return {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
 
 
-def _snap_along_normal(model, xd, normals, rc, g, viewpoints):
+def _snap_along_normal(model, xd, normals, rc, g, views):
     """Move points (G, 3) to the surface met marching back along -n from ``snap_lift_voxels`` outside."""
     lift = rc.snap_lift_voxels * model.voxel_m
     share = None
@@ -136,7 +136,19 @@ def _snap_along_normal(model, xd, normals, rc, g, viewpoints):
     return xd, normals, share
 
 
-def _snap_from_viewpoints(model, xd, normals, rc, g, viewpoints):
+def _pick_cameras(xd: torch.Tensor, centres: torch.Tensor, axes, cone_deg: float, g: torch.Generator):
+    """Per point (G, 3) the index (G,) of a seeded random camera, among those that see it within
+    ``cone_deg`` of their optical axis (``axes`` (M, 3) unit, or None: any camera); any camera where none."""
+    m = len(centres)
+    r = torch.rand(len(xd), m, generator=g).to(xd.device)
+    if axes is None:
+        return r.argmax(1)
+    v = torch.nn.functional.normalize(xd[:, None, :] - centres[None], dim=-1)  # (G, M, 3)
+    sees = (v * axes[None]).sum(-1) >= math.cos(math.radians(cone_deg))
+    return torch.where(sees.any(1), (r + sees.float()).argmax(1), r.argmax(1))
+
+
+def _snap_from_viewpoints(model, xd, normals, rc, g, views):
     """Move each point to the first surface seen from a random viewpoint (M, 3) towards it; orient n to it.
 
     A point the walk leaves inside a solid (where the density of never-seen interiors may fall inwards, so
@@ -144,22 +156,15 @@ def _snap_from_viewpoints(model, xd, normals, rc, g, viewpoints):
     it faces away from the viewpoint that sees the surface.
     """
     dev = xd.device
+    viewpoints, view_axes = views
     vp = torch.as_tensor(np.asarray(viewpoints), dtype=torch.float32, device=dev)
-    cam = vp[torch.randint(0, len(vp), (len(xd),), generator=g).to(dev)]
+    if view_axes is None or rc.snap_view_cone_deg is None:
+        cam = vp[torch.randint(0, len(vp), (len(xd),), generator=g).to(dev)]
+    else:  # a camera that photographed the point: its ray through the point was fitted in training
+        axes = torch.as_tensor(np.asarray(view_axes), dtype=torch.float32, device=dev)
+        cam = vp[_pick_cameras(xd, vp, axes, rc.snap_view_cone_deg, g)]
     dirs = torch.nn.functional.normalize(xd - cam, dim=-1)
-    outs = []
-    with torch.no_grad():
-        for i in range(0, len(xd), 8192):
-            s = slice(i, i + 8192)
-            o = model.render_rays(cam[s], dirs[s], background=False, with_alpha=True)
-            # the median termination (accumulated opacity crosses half the total): robust to thin fog in
-            # front of the surface, which biases the expected depth towards the camera
-            cum = o["weights"].cumsum(-1)
-            k = (cum < 0.5 * o["opacity"][:, None]).sum(-1).clamp_max(cum.shape[1] - 1)
-            o["depth"] = o["t"].gather(1, k[:, None])[:, 0]
-            outs.append({"opacity": o["opacity"], "depth": o["depth"]})
-    acc = torch.cat([o["opacity"] for o in outs])
-    depth = torch.cat([o["depth"] for o in outs])
+    depth, acc = _median_depth(model, cam, dirs)
     ok = acc >= rc.snap_min_opacity
     share = float(ok.float().mean())
     if not ok.any():
@@ -167,10 +172,63 @@ def _snap_from_viewpoints(model, xd, normals, rc, g, viewpoints):
     xs = cam + depth[:, None] * dirs
     pick = _refill(torch.arange(len(xd), device=dev), ok, g)
     xd, cam, dirs = xs[pick], cam[pick], dirs[pick]
-    # the gradient is measured a little in front of the surface, on the rising flank of the density
-    normals = _normals(model, xd - rc.normal_offset_voxels * model.voxel_m * dirs, rc, g)
+    if rc.normal_mode not in NORMAL_MODES:
+        raise ValueError(f"unknown ray_cache.normal_mode {rc.normal_mode!r}; known: {', '.join(NORMAL_MODES)}")
+    normals = NORMAL_MODES[rc.normal_mode](model, xd, cam, dirs, rc, g)
     flip = ((cam - xd) * normals).sum(-1, keepdim=True) < 0
     return xd, torch.where(flip, -normals, normals), share
+
+
+@torch.no_grad()
+def _median_depth(model: TensoRF, cam: torch.Tensor, dirs: torch.Tensor, chunk: int = 8192):
+    """Median termination distance (N,) metres and opacity (N,) of rays from ``cam`` along unit ``dirs`` (N, 3).
+
+    The median (where the accumulated opacity crosses half its total) is robust to thin fog in front of the
+    surface, which biases the expected depth towards the camera.
+    """
+    depth, acc = [], []
+    for i in range(0, len(cam), chunk):
+        s = slice(i, i + chunk)
+        o = model.render_rays(cam[s], dirs[s], background=False, with_alpha=True)
+        cum = o["weights"].cumsum(-1)
+        k = (cum < 0.5 * o["opacity"][:, None]).sum(-1).clamp_max(cum.shape[1] - 1)
+        depth.append(o["t"].gather(1, k[:, None])[:, 0])
+        acc.append(o["opacity"])
+    return torch.cat(depth), torch.cat(acc)
+
+
+def _gradient_normals_in_front(model, xd, cam, dirs, rc, g):
+    """``gradient``: -grad sigma, measured ``normal_offset_voxels`` in front of the surface (rising flank)."""
+    return _normals(model, xd - rc.normal_offset_voxels * model.voxel_m * dirs, rc, g)
+
+
+def _depth_normals(model, xd, cam, dirs, rc, g):
+    """``depth``: the normal of the rendered surface around each point, from the same camera.
+
+    Four rays through points ``normal_stencil_voxels`` beside the surface point (along two directions
+    orthogonal to the ray) hit the surface at ``p1+, p1-, p2+, p2-``; ``n = (p1+ - p1-) x (p2+ - p2-)``.
+    Uses the geometry the photos constrain (the median termination) instead of the density gradient, which is
+    noisy in the fog of a short CPU run. Where a stencil ray stays below ``snap_min_opacity`` the gradient
+    normal is kept.
+    """
+    helper = torch.where(
+        dirs[:, :1].abs() < 0.9, torch.tensor([[1.0, 0, 0]], device=dirs.device), torch.tensor([[0, 1.0, 0]])
+    )
+    t1 = torch.nn.functional.normalize(torch.cross(helper, dirs, dim=-1), dim=-1)
+    t2 = torch.cross(dirs, t1, dim=-1)
+    h = rc.normal_stencil_voxels * model.voxel_m
+    targets = torch.cat([xd + h * t1, xd - h * t1, xd + h * t2, xd - h * t2])
+    c4 = cam.repeat(4, 1)
+    d4 = torch.nn.functional.normalize(targets - c4, dim=-1)
+    depth, acc = _median_depth(model, c4, d4)
+    hits = (c4 + depth[:, None] * d4).view(4, len(xd), 3)
+    n = torch.cross(hits[0] - hits[1], hits[2] - hits[3], dim=-1)
+    good = (acc.view(4, -1) >= rc.snap_min_opacity).all(0) & (n.norm(dim=-1) > 1e-9)
+    fallback = _gradient_normals_in_front(model, xd, cam, dirs, rc, g)
+    return torch.where(good[:, None], torch.nn.functional.normalize(n, dim=-1), fallback)
+
+
+NORMAL_MODES = {"gradient": _gradient_normals_in_front, "depth": _depth_normals}
 
 
 def _refill(values: torch.Tensor, ok: torch.Tensor, g: torch.Generator) -> torch.Tensor:
@@ -186,11 +244,18 @@ SNAP_MODES = {"normal": _snap_along_normal, "view": _snap_from_viewpoints}
 
 
 def build_ray_cache(
-    model: TensoRF, rc: RayCacheConfig, *, progress: bool = True, viewpoints: np.ndarray | None = None
+    model: TensoRF,
+    rc: RayCacheConfig,
+    *,
+    progress: bool = True,
+    viewpoints: np.ndarray | None = None,
+    view_axes: np.ndarray | None = None,
 ) -> RayCache:
     """Sample G surface points by the thresholded random walk, then 27 isocell rays each (deterministic).
 
-    ``viewpoints`` (M, 3) ENU metres: the training camera centres, for the ``view`` snap mode; without them
+    ``viewpoints`` (M, 3) ENU metres: the training camera centres, for the ``view`` snap mode, and
+    ``view_axes`` (M, 3) their unit optical axes (ENU; optional: cameras are then drawn among those that see
+    the point within ``snap_view_cone_deg`` of their axis, else among all); without viewpoints
     the ``normal`` snap is used (recorded in ``params["snap_mode"]``).
     """
     from tqdm import tqdm
@@ -230,7 +295,7 @@ def build_ray_cache(
         if rc.snap_mode not in SNAP_MODES:
             raise ValueError(f"unknown ray_cache.snap_mode {rc.snap_mode!r}; known: {', '.join(SNAP_MODES)}")
         mode = rc.snap_mode if viewpoints is not None and len(viewpoints) else "normal"
-        xd, normals, snapped_share = SNAP_MODES[mode](model, xd, normals, rc, g, viewpoints)
+        xd, normals, snapped_share = SNAP_MODES[mode](model, xd, normals, rc, g, (viewpoints, view_axes))
 
     pattern = isocell_directions()
     n_np = normals.detach().cpu().numpy().astype(np.float64)

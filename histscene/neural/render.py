@@ -78,6 +78,16 @@ def build_neural_scene(
     ``preset``: a preset name (``histscene.neural.config.PRESETS``) or a :class:`TensorfConfig`.
     """
     cfg = get_preset(preset) if isinstance(preset, str) else preset
+    threads = torch.get_num_threads()
+    if cfg.cpu_threads and pick_device(device).type == "cpu":
+        torch.set_num_threads(cfg.cpu_threads)
+    try:
+        return _build(layout, cfg, overwrite=overwrite, progress=progress, device=device)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _build(layout: SceneLayout, cfg: TensorfConfig, *, overwrite: bool, progress: bool, device: str | None) -> dict:
     report = train(layout, cfg, overwrite=overwrite, progress=progress, device=device)
     if report["status"] == "interrupted":
         return report
@@ -89,9 +99,10 @@ def build_neural_scene(
         cached = load_ray_cache(layout).params
         cache_ok = cached.get("checkpoint") == meta and cached.get("config") == dataclasses.asdict(cfg.ray_cache)
     if not cache_ok:
-        from histscene.neural.data import camera_centres
+        from histscene.neural.data import camera_axes, read_model
 
-        cache = build_ray_cache(model, cfg.ray_cache, progress=progress, viewpoints=camera_centres(layout))
+        centres, axes = camera_axes(im for im in read_model(layout).images.values() if im.has_pose)
+        cache = build_ray_cache(model, cfg.ray_cache, progress=progress, viewpoints=centres, view_axes=axes)
         cache.params["checkpoint"] = meta
         save_ray_cache(layout.ray_cache, cache)
     summary = {

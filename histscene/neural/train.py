@@ -47,6 +47,18 @@ def ssim(a: np.ndarray, b: np.ndarray) -> float:
     return float(structural_similarity(a, b, channel_axis=-1, data_range=1.0, win_size=win, gaussian_weights=win >= 7))
 
 
+def fit_gain(rendered: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``rendered`` (H, W, 3) times the per-channel gain that best fits ``target`` (least squares), in [0, 1].
+
+    Three numbers per image: the exposure and white balance of a held-out photo, which no model of the
+    scene can know (NeRF-W evaluates its appearance codes the same way, fitted on the test image).
+    """
+    r = rendered.reshape(-1, 3).astype(np.float64)
+    t = target.reshape(-1, 3).astype(np.float64)
+    gain = (r * t).sum(0) / np.maximum((r * r).sum(0), 1e-12)
+    return np.clip(rendered * gain.astype(np.float32), 0, 1)
+
+
 # --------------------------------------------------------------------------- checkpoints
 
 
@@ -106,8 +118,11 @@ def evaluate_views(model: TensoRF, views: list[View], device: torch.device, *, w
         row = {"image": v.name, "psnr_db": psnr(out["rgb"], v.rgb)}
         if with_ssim:
             row["ssim"] = ssim(out["rgb"], v.rgb)
+            row["psnr_gain_fitted_db"] = psnr(fit_gain(out["rgb"], v.rgb), v.rgb)
         per.append(row)
     summary = {"num_images": len(per), "psnr_db": float(np.mean([r["psnr_db"] for r in per])) if per else None}
+    if with_ssim:  # an unseen photo's exposure / white balance is unknown: the PSNR after fitting them too
+        summary["psnr_gain_fitted_db"] = float(np.mean([r["psnr_gain_fitted_db"] for r in per])) if per else None
     if with_ssim:
         summary["ssim"] = float(np.mean([r["ssim"] for r in per])) if per else None
     summary["per_image"] = per
@@ -140,6 +155,7 @@ def _optimiser(model: TensoRF, cfg: TensorfConfig, lr_scale: float) -> torch.opt
             {"params": model.grid_parameters(), "lr": cfg.lr_grid * lr_scale},
             {"params": model.network_parameters(), "lr": cfg.lr_mlp * lr_scale},
             {"params": model.background_parameters(), "lr": cfg.lr_background * lr_scale},
+            {"params": model.gain_parameters(), "lr": cfg.lr_gain * lr_scale},
         ],
         betas=(0.9, 0.99),  # TensoRF
     )
@@ -183,7 +199,13 @@ def train(
         data.box_max,
         grid_resolution(data.box_min, data.box_max, cfg.grid_init),
         data.num_images,
-    ).to(dev)
+    )
+    extent = getattr(model.background, "extent", None)  # the flat-ground backgrounds: their plane / room
+    if extent == "ground":
+        model.background.set_ground(data.ground_z, data.ground_lo, data.ground_hi)
+    elif extent == "room":
+        model.background.set_ground(data.ground_z, data.room_lo, data.room_hi, data.room_top)
+    model = model.to(dev)
     gen = torch.Generator().manual_seed(cfg.seed)
     decay = cfg.lr_decay_ratio ** (1 / max(1, cfg.steps))
     start, elapsed, curve = 0, 0.0, []
