@@ -77,6 +77,11 @@ class ReconstructConfig:
     known_pose_pnp_max_offset_m: float = 3.0  # a PnP-registered frame must lie this close to its panorama
     known_pose_min_frame_points: int = 15  # known poses: a rig frame needs this many observations to stay
     known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
+    known_pose_gps_prior: bool = True  # known poses: GPS position priors (prior_sigma_m, _up_m) fix the BA gauge
+    known_pose_guided_matching: bool = True  # known poses: re-match posed pairs along epipolar lines, map again
+    known_pose_guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px
+    known_pose_guided_ratio: float = 0.8  # guided matching: best vs second-best candidate on the band (Lowe)
+    known_pose_guided_max_distance: float = 0.7  # guided matching: cap on unit-descriptor L2 distance (SIFT)
 
 
 @dataclass(kw_only=True)

@@ -9,11 +9,12 @@ import pytest
 from PIL import Image
 
 from histscene.build import align, ingest, reconstruct
-from histscene.build.known_poses import can_use_known_poses
+from histscene.build.known_poses import _epipolar_matches, can_use_known_poses
 from histscene.build.rigs import cam_from_enu_heading
 from histscene.build.run import local_scene_config
+from histscene.config import ReconstructConfig
 from histscene.demo import build_scene, render_view
-from histscene.geometry import Pose, enu_to_geodetic, umeyama
+from histscene.geometry import Pose, enu_to_geodetic, geodetic_to_enu, umeyama
 from histscene.layout import SceneLayout, read_json
 
 ORIGIN = (46.52, 6.63, 0.0)  # arbitrary WGS84 origin of the synthetic ENU frame
@@ -70,26 +71,65 @@ def test_known_poses_put_the_frames_in_one_metric_model(panorama_scene):
     assert summary["registered"] >= 20  # of 25 (24 with a heading)
     assert summary["mean_reprojection_error_px"] < 1.5
     model = pycolmap.Reconstruction(str(layout.model_dir))
-    names, got, want = [], [], []
+    manifest = pd.read_parquet(layout.manifest("contemporary")).set_index("path")
+    origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
+    names, got, want, gps = [], [], [], []
     for image in model.images.values():
         if image.has_pose:
             name = image.name.split("local-")[-1]
             names.append(name)
             got.append(image.projection_center())
             want.append(truth[name])
-    got, want = np.array(got), np.array(want)
+            row = manifest.loc[image.name]
+            gps.append(np.asarray(geodetic_to_enu(row["lat"], row["lon"], 0.0, origin), float).reshape(3))
+    got, want, gps = np.array(got), np.array(want), np.array(gps)
     # frames of one panorama (its rig) keep one centre; p4_4 (heading range) is registered by PnP on its own
     for p in range(len(CENTRES)):
         members = [g for n, g in zip(names, got, strict=True) if n.startswith(f"p{p}_") and n != "p4_4.png"]
         if len(members) > 1:
             assert np.ptp(np.array(members), axis=0).max() < 0.3
-    # the model keeps the true layout: no collapse (scale ~1), centres within the GPS noise after a similarity
-    # (bundle adjustment leaves the gauge free, so the whole model may shift by the GPS noise)
+    # the GPS position priors fix the gauge: the model sits on the GPS in the scene's ENU frame without any
+    # similarity (horizontal offsets ~ the 1 m GPS noise), and its scale is the GPS's own (the least-squares
+    # similarity of the true layout onto the noisy GPS), not a drift of the bundle adjustment
+    horizontal = np.linalg.norm((got - gps)[:, :2], axis=1)
+    assert np.median(horizontal) < 1.5
+    gps_scale = umeyama(gps, want, with_scale=True).scale
     sim = umeyama(got, want, with_scale=True)
-    assert 0.8 < sim.scale < 1.25  # free-gauge BA without GPS priors drifts in scale (docs/REGISTRATION.md)
-    assert np.median(np.linalg.norm(sim.apply(got) - want, axis=1)) < 2.0  # GPS noise: 1 m per axis
+    assert abs(sim.scale - gps_scale) < 0.03  # without priors: 0.93-1.19 over three runs (REGISTRATION.md)
+    assert np.median(np.linalg.norm(sim.apply(got) - want, axis=1)) < 0.5  # shape: 0.1 m with priors
     # ... and the align stage finds it metric
     align.run(scene=cfg, layout=layout)
     report = read_json(layout.alignment)
     assert report["metric"]
     assert report["residual_horizontal_m"]["median"] < 2.5
+
+
+def test_guided_matching_keeps_only_epipolar_consistent_descriptor_matches():
+    """Pose-derived F: a feature matches the best descriptor on its epipolar band, never one off the band."""
+    rng = np.random.default_rng(0)
+    k = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    world = rng.uniform([-10, -5, 8], [10, 5, 30], (200, 3))  # points in front of camera 1 (its frame = world)
+    r2 = cam_from_enu_heading(10.0) @ cam_from_enu_heading(0.0).T  # camera 2: 10° yaw, 2 m to the right
+    t2 = -r2 @ np.array([2.0, 0.0, 0.0])
+    x1 = world @ k.T
+    x1 = x1[:, :2] / x1[:, 2:]
+    c2 = world @ r2.T + t2
+    x2 = c2 @ k.T
+    x2 = x2[:, :2] / x2[:, 2:]
+    desc = rng.normal(size=(200, 128)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    noisy = desc + 0.02 * rng.normal(size=desc.shape).astype(np.float32)
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    # image 2: the true projections, plus for the first 20 points a copy of the descriptor 40 px off the line
+    decoy_xy = x2[:20] + np.array([0.0, 40.0])
+    xy2 = np.r_[x2, decoy_xy].astype(np.float32)
+    d2 = np.r_[noisy, desc[:20]]
+    e = np.array([[0, -t2[2], t2[1]], [t2[2], 0, -t2[0]], [-t2[1], t2[0], 0]]) @ r2
+    fmat = np.linalg.inv(k).T @ e @ np.linalg.inv(k)
+    cfg = ReconstructConfig()
+    matches = _epipolar_matches(x1.astype(np.float32), desc, xy2, d2, fmat / np.linalg.norm(fmat), cfg)
+    assert len(matches) >= 150  # of 200 (points whose epipolar bands cross keep a second candidate)
+    assert np.all(matches[:, 0] == matches[:, 1])  # every match is the true one: no decoy (index >= 200)
+    # a wrong pose (camera 2 yawed 20° more) puts the true correspondences off the band
+    wrong = fmat @ (k @ cam_from_enu_heading(20.0) @ np.linalg.inv(k))
+    assert len(_epipolar_matches(x1.astype(np.float32), desc, xy2, d2, wrong / np.linalg.norm(wrong), cfg)) < 20

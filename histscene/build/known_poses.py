@@ -11,22 +11,29 @@ corrected:
 2. the database's verified matches are triangulated with these poses held fixed, first with a loose angular
    tolerance (GPS is metres off);
 3. bundle adjustment with the rig poses free, sensor-from-rig and the intrinsics (focal prior of the
-   panorama self-calibration) fixed, Cauchy loss; outlier points are filtered, tracks completed, merged and
-   retriangulated with tightening thresholds, ``known_pose_rounds`` times;
+   panorama self-calibration) fixed, Cauchy loss, and one GPS position prior per frame
+   (``known_pose_gps_prior``: COLMAP's pose-prior bundle adjustment, σ ``prior_sigma_m`` /
+   ``prior_sigma_up_m``; the priors fix the gauge, so scale and position do not drift); outlier points
+   are filtered, tracks completed, merged and retriangulated with tightening thresholds,
+   ``known_pose_rounds`` times;
 4. frames without a heading (a heading range in the source) are registered by PnP against the triangulated
    points (COLMAP's incremental registration continuing from this model); duplicates of a registered frame
    take its pose;
 5. rig frames whose images end up with fewer than ``known_pose_min_frame_points`` observations keep no pose
    (nothing supports them beyond GPS).
 
-All poses are ``cam_from_world`` (OpenCV axes) in a frame that starts as ENU; bundle adjustment moves the
-gauge a little, so the align stage fits the GPS again and reports the residual. The diagnostics include the
+With ``known_pose_guided_matching`` the posed pairs are then matched again along the epipolar lines of the
+model's poses (``guided_rematch``) and steps 1-5 run once more on those matches.
+
+All poses are ``cam_from_world`` (OpenCV axes) in the scene's ENU frame (metres; held there by the GPS
+priors); the align stage fits the GPS again and reports the residual. The diagnostics include the
 spread of the panorama centres against their GPS positions (a collapsed model shows a small ratio).
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -189,13 +196,84 @@ def _centre_spread(recon: pycolmap.Reconstruction, gps: dict[int, np.ndarray]) -
     }
 
 
-def _refine(mapper, recon, cfg: ReconstructConfig, rounds: list[tuple[float, float]], log_tag: str) -> None:
+def _gps_by_image(recon: pycolmap.Reconstruction, manifest: pd.DataFrame, origin, height_m: float) -> dict:
+    """image_id -> (3,) GPS centre (ENU metres, ``height_m`` above the origin) of the image's panorama group.
+
+    All frames of a panorama share its mean GPS position; images without GPS are left out.
+    """
+    rows = manifest.set_index("path")
+    groups = pano_groups(manifest)
+    by_group: dict[str, list[np.ndarray]] = {}
+    for path, row in rows.iterrows():
+        if np.isfinite(row["lat"]) and np.isfinite(row["lon"]):
+            xyz = geodetic_to_enu(row["lat"], row["lon"], origin[2] + height_m, origin)
+            by_group.setdefault(groups[path], []).append(np.asarray(xyz, float).reshape(3))
+    centre = {g: np.mean(v, axis=0) for g, v in by_group.items()}
+    return {
+        image_id: centre[groups[image.name]]
+        for image_id, image in recon.images.items()
+        if image.name in groups and groups[image.name] in centre
+    }
+
+
+def _position_priors(recon: pycolmap.Reconstruction, gps_by_image: dict, cfg: ReconstructConfig) -> list:
+    """One GPS position prior per registered frame (on its reference image, else its first image).
+
+    A panorama's GPS is one measurement: its rig frame gets one prior, not one per sensor. Covariance
+    diag(``prior_sigma_m``², ``prior_sigma_m``², ``prior_sigma_up_m``²) in ENU metres.
+    """
+    cov = np.diag([cfg.prior_sigma_m**2, cfg.prior_sigma_m**2, cfg.prior_sigma_up_m**2])
+    priors = []
+    for frame_id in recon.reg_frame_ids():
+        frame = recon.frames[frame_id]
+        ids = [i for i in _image_ids(frame) if i in gps_by_image]
+        if not ids:
+            continue
+        ref = [i for i in ids if recon.images[i].camera_id == frame.rig.ref_sensor_id.id]
+        image = recon.images[(ref or ids)[0]]
+        prior = pycolmap.PosePrior()
+        prior.corr_data_id = image.data_id
+        prior.position = np.asarray(gps_by_image[image.image_id], float).reshape(3, 1)
+        prior.position_covariance = cov
+        prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+        priors.append(prior)
+    return priors
+
+
+def _adjust_bundle(mapper, recon, cfg: ReconstructConfig, opts, gps_by_image: dict | None) -> None:
+    """Global bundle adjustment; with ``gps_by_image`` the GPS position priors fix the gauge (metric, ENU).
+
+    Without priors: the mapper's own global bundle adjustment (gauge fixed by two frames: scale and
+    position drift with the weak matches).
+    """
+    ba = _ba_options(cfg)
+    if gps_by_image is None:
+        mapper.adjust_global_bundle(opts, ba)
+        return
+    mapper.observation_manager.filter_observations_with_negative_depth()
+    config = pycolmap.BundleAdjustmentConfig()
+    for frame_id in recon.reg_frame_ids():
+        for image_id in _image_ids(recon.frames[frame_id]):
+            config.add_image(image_id)
+    prior_opts = pycolmap.PosePriorBundleAdjustmentOptions()
+    # GPS outliers (a few metres is normal, tens happen) must not bend the model: robust loss on the
+    # covariance-weighted residual, scale = the 95 % radius of a 3-D Gaussian (in sigmas)
+    prior_opts.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    prior_opts.alignment_ransac.random_seed = cfg.seed
+    priors = _position_priors(recon, gps_by_image, cfg)
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(ba, prior_opts, config, priors, recon)
+    adjuster.solve()
+
+
+def _refine(
+    mapper, recon, cfg: ReconstructConfig, rounds: list[tuple[float, float]], log_tag: str, gps_by_image
+) -> None:
     """Rounds of (bundle adjustment, filtering, track completion/merging, retriangulation)."""
     for angle, reproj in rounds:
         tri = _tri_options(angle, reproj, cfg.seed)
         opts = _mapper_options(cfg, reproj)
         n_filtered = mapper.filter_points(opts)  # first drop what the current poses cannot explain
-        mapper.adjust_global_bundle(opts, _ba_options(cfg))
+        _adjust_bundle(mapper, recon, cfg, opts, gps_by_image)
         n_filtered += mapper.filter_points(opts)
         n_merged = mapper.complete_and_merge_tracks(tri)
         n_re = mapper.retriangulate(tri)
@@ -205,6 +283,121 @@ def _refine(mapper, recon, cfg: ReconstructConfig, rounds: list[tuple[float, flo
         )
 
 
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def _epipolar_matches(
+    x1: np.ndarray, d1: np.ndarray, x2: np.ndarray, d2: np.ndarray, f: np.ndarray, cfg: ReconstructConfig
+) -> np.ndarray:
+    """Guided matching of two images under a fundamental matrix ``f`` (x2ᵀ F x1 = 0).
+
+    ``x1`` (n, 2) / ``x2`` (m, 2): keypoints (px); ``d1`` (n, 128) / ``d2`` (m, 128): unit descriptors
+    (float32). A pair (i, j) is a candidate when each point lies within ``known_pose_guided_band_px`` of the
+    other's epipolar line; each feature keeps its most similar candidate when it beats the second-best
+    candidate by the ratio ``known_pose_guided_ratio`` (descriptor distances) and lies within
+    ``known_pose_guided_max_distance``; only mutual choices stay. Returns (k, 2) feature indices (uint32).
+    """
+    h1 = np.c_[x1, np.ones(len(x1), np.float32)].astype(np.float32)
+    h2 = np.c_[x2, np.ones(len(x2), np.float32)].astype(np.float32)
+    f = f.astype(np.float32)
+    lines2 = h1 @ f.T  # (n, 3) epipolar lines in image 2
+    lines1 = h2 @ f  # (m, 3) epipolar lines in image 1
+    alg = np.abs(h2 @ lines2.T)  # (m, n): |x2ᵀ F x1|
+    band = cfg.known_pose_guided_band_px
+    near = (alg <= band * np.hypot(lines2[:, 0], lines2[:, 1])[None, :]) & (
+        alg <= band * np.hypot(lines1[:, 0], lines1[:, 1])[:, None]
+    )
+    j, i = np.nonzero(near)  # candidate pairs, sparse: a few % of all
+    if len(i) == 0:
+        return np.zeros((0, 2), np.uint32)
+    dist = np.sqrt(np.maximum(2.0 - 2.0 * np.einsum("kd,kd->k", d1[i], d2[j]), 0.0))
+
+    def best(rows: np.ndarray, cols: np.ndarray) -> dict[int, int]:
+        """row -> its most similar candidate column, where the ratio test and the distance cap pass."""
+        order = np.lexsort((dist, rows))
+        r, c, d = rows[order], cols[order], dist[order]
+        first = np.r_[True, r[1:] != r[:-1]]  # first (smallest distance) entry of each row
+        idx = np.flatnonzero(first)
+        nxt = idx + 1
+        has_second = (nxt < len(r)) & (r[np.minimum(nxt, len(r) - 1)] == r[idx])
+        second = np.where(has_second, d[np.minimum(nxt, len(r) - 1)], np.inf)
+        ok = (d[idx] <= cfg.known_pose_guided_max_distance) & (d[idx] < cfg.known_pose_guided_ratio * second)
+        return dict(zip(r[idx][ok].tolist(), c[idx][ok].tolist(), strict=True))
+
+    j_of_i = best(i, j)
+    i_of_j = best(j, i)
+    out = [(a, b) for a, b in j_of_i.items() if i_of_j.get(b) == a]
+    return np.array(out, np.uint32).reshape(-1, 2)
+
+
+def guided_rematch(database: Path, recon: pycolmap.Reconstruction, cfg: ReconstructConfig) -> dict:
+    """Re-match every matched pair of posed images in different rig frames under their known relative pose.
+
+    The pose-derived fundamental matrix (current ``cam_from_world`` of both images, the model's cameras)
+    replaces the chance fundamental-matrix fits of the verification: the pair's two-view geometry in
+    ``database`` becomes the guided matches (``_epipolar_matches``; configuration CALIBRATED, E, F and
+    ``cam2_from_cam1`` from the poses). Pairs inside one rig frame (pure rotations) and pairs with an
+    unposed image keep theirs; a pair with fewer than ``known_pose_min_matches`` guided matches keeps its
+    old verification. Returns diagnostics (pairs, matches before/after).
+    """
+    db = pycolmap.Database.open(database)
+    try:
+        pair_ids, _ = db.read_all_matches()
+        old = dict(zip(*db.read_two_view_geometries(), strict=True))
+        feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+        def features(image_id: int) -> tuple[np.ndarray, np.ndarray]:
+            if image_id not in feats:
+                desc = db.read_descriptors(image_id).data.astype(np.float32)
+                desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-9)
+                feats[image_id] = (db.read_keypoints(image_id)[:, :2].astype(np.float32), desc)
+            return feats[image_id]
+
+        todo = []
+        for pid in pair_ids:
+            i1, i2 = (int(v) for v in pycolmap.pair_id_to_image_pair(pid))
+            if i1 not in recon.images or i2 not in recon.images:
+                continue
+            a, b = recon.images[i1], recon.images[i2]
+            if not (a.has_pose and b.has_pose) or a.frame_id == b.frame_id:
+                continue
+            rel = b.cam_from_world() * a.cam_from_world().inverse()
+            if np.linalg.norm(rel.translation) >= 0.5:  # else duplicates / one position: no epipolar geometry
+                todo.append((pid, i1, i2, rel))
+        rewritten: list[tuple[int, int, pycolmap.TwoViewGeometry]] = []
+        before = after = 0
+        for pid, i1, i2, rel in tqdm(todo, desc="guided matching (known poses)", leave=False):
+            t = np.asarray(rel.translation, float)
+            e = _skew(t / np.linalg.norm(t)) @ rel.rotation.matrix()
+            k1 = recon.cameras[recon.images[i1].camera_id].calibration_matrix()
+            k2 = recon.cameras[recon.images[i2].camera_id].calibration_matrix()
+            f = np.linalg.inv(k2).T @ e @ np.linalg.inv(k1)
+            matches = _epipolar_matches(*features(i1), *features(i2), f / np.linalg.norm(f), cfg)
+            n_old = len(old[pid].inlier_matches) if pid in old else 0
+            before += n_old
+            if len(matches) < cfg.known_pose_min_matches:
+                after += n_old
+                continue
+            geom = pycolmap.TwoViewGeometry()
+            geom.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            geom.E, geom.F = e, f
+            geom.cam2_from_cam1 = rel
+            geom.inlier_matches = matches
+            rewritten.append((i1, i2, geom))
+            after += len(matches)
+        with pycolmap.DatabaseTransaction(db):
+            for i1, i2, geom in rewritten:
+                if db.exists_two_view_geometry(i1, i2):
+                    db.update_two_view_geometry(i1, i2, geom)
+                else:
+                    db.write_two_view_geometry(i1, i2, geom)
+    finally:
+        db.close()
+    n_pairs, n_rewritten = len(todo), len(rewritten)
+    return {"pairs_posed": n_pairs, "pairs_rewritten": n_rewritten, "matches_before": before, "matches_after": after}
+
+
 def reconstruct_known_poses(
     database: Path, manifest: pd.DataFrame, origin: tuple[float, float, float], cfg: ReconstructConfig
 ) -> tuple[pycolmap.Reconstruction, dict]:
@@ -212,8 +405,27 @@ def reconstruct_known_poses(
 
     ``manifest``: the contemporary manifest (paths = database image names; ``lat``, ``lon``, ``compass_deg``,
     ``extra.pano_id``, ``sha256``); ``origin``: scene origin (lat °, lon °, alt m). Returns the model (poses
-    ``cam_from_world``, frame ≈ ENU metres) and diagnostics.
+    ``cam_from_world``, frame ≈ ENU metres) and diagnostics. With ``known_pose_guided_matching`` the posed
+    pairs are re-matched under the first model's poses (``guided_rematch``, rewriting their two-view
+    geometries in ``database``) and the mapping runs again from them (diagnostics ``guided_matching`` and
+    ``first_pass``).
     """
+    recon, diag = _map_known_poses(database, manifest, origin, cfg)
+    if not cfg.known_pose_guided_matching:
+        return recon, diag
+    t0 = time.perf_counter()
+    guided = guided_rematch(database, recon, cfg)
+    guided["seconds"] = round(time.perf_counter() - t0, 2)
+    first = {"registered_images": recon.num_reg_images(), "points3D": recon.num_points3D()}
+    log.info(f"known poses: guided matching under the first model's poses: {guided}")
+    recon, diag = _map_known_poses(database, manifest, origin, cfg)
+    return recon, {**diag, "guided_matching": guided, "first_pass": first}
+
+
+def _map_known_poses(
+    database: Path, manifest: pd.DataFrame, origin: tuple[float, float, float], cfg: ReconstructConfig
+) -> tuple[pycolmap.Reconstruction, dict]:
+    """One known-pose mapping pass over the database's current two-view geometries."""
     db = pycolmap.Database.open(database)
     try:
         cache_opts = pycolmap.DatabaseCacheOptions()
@@ -243,7 +455,8 @@ def reconstruct_known_poses(
     start = cfg.known_pose_initial_angle_deg
     steps = np.geomspace(start, 2.0, max(cfg.known_pose_rounds, 2))
     rounds = [(float(a), float(max(4.0, 2 * a))) for a in steps]
-    _refine(mapper, recon, cfg, rounds, "known poses")
+    gps_by_image = _gps_by_image(recon, manifest, origin, cfg.known_pose_height_m) if cfg.known_pose_gps_prior else None
+    _refine(mapper, recon, cfg, rounds, "known poses", gps_by_image)
 
     # frames without a heading (or without GPS): PnP against the triangulated points
     # frames without a heading (or without GPS): PnP against the triangulated points; a frame shares its
@@ -275,7 +488,7 @@ def reconstruct_known_poses(
         if not added:
             break
     # final rounds at COLMAP's tolerances: BA moves the poses a little more, retriangulation adds tracks
-    _refine(mapper, recon, cfg, [(2.0, 4.0)] * 2, "known poses (final)")
+    _refine(mapper, recon, cfg, [(2.0, 4.0)] * 2, "known poses (final)", gps_by_image)
 
     # duplicates of a registered frame take its pose
     n_dup = 0
