@@ -131,6 +131,7 @@ class RegisterConfig:
     max_height_m: float = 120.0  # acceptance rule: camera height above the scene's ground (ENU z)
     min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
+    feature_workers: int = 2  # processes extracting historic SIFT ahead of matching (1: none; SIFT holds the GIL)
 
 
 @dataclass(kw_only=True)

@@ -16,9 +16,12 @@ the table ``registration/historic.parquet`` is written at the end.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -417,6 +420,46 @@ def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: flo
     return reasons
 
 
+def historic_features(grey: np.ndarray, cfg: RegisterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A historic photo's SIFT features as the register stage extracts them: (kp (N, 2) px, desc (N, 128))."""
+    sift_keys = ("upright", "domain_size_pooling", "estimate_affine_shape")
+    return extract_sift(
+        preprocess(grey, cfg),
+        max_image_size=1024 if cfg.naive else cfg.max_image_size,
+        max_num_features=4096 if cfg.naive else cfg.max_num_features,
+        border_frac=0.0 if cfg.naive else cfg.border_frac,
+        **({} if cfg.naive else {k: getattr(cfg, k) for k in sift_keys}),
+    )
+
+
+def _features_job(job: tuple[str, RegisterConfig]) -> tuple[np.ndarray, np.ndarray, int, int, float]:
+    """Worker: read one photo and extract its features (kp, desc, width, height, seconds)."""
+    t0 = time.perf_counter()
+    path, cfg = job
+    grey = read_grey(path)
+    kp, desc = historic_features(grey, cfg)
+    return kp, desc, grey.shape[1], grey.shape[0], time.perf_counter() - t0
+
+
+@contextlib.contextmanager
+def _feature_stream(paths: list[str], cfg: RegisterConfig):
+    """Features of ``paths`` in order, as an iterator of (kp, desc, width, height, seconds).
+
+    With ``cfg.feature_workers`` > 1 they are extracted ahead in that many processes (pycolmap's SIFT holds
+    the GIL, so threads would not overlap) while the caller matches the previous photos.
+    """
+    jobs = [(p, cfg) for p in paths]
+    if cfg.feature_workers > 1 and len(jobs) > 1:
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process holding pycolmap/OpenMP threads
+        pool = ProcessPoolExecutor(max_workers=min(cfg.feature_workers, len(jobs)), mp_context=ctx)
+        try:
+            yield pool.map(_features_job, jobs)
+        finally:  # an interrupted stage does not wait for the photos nobody will register now
+            pool.shutdown(wait=True, cancel_futures=True)
+    else:
+        yield map(_features_job, jobs)
+
+
 def register_image(
     grey: np.ndarray,
     index: PointIndex,
@@ -425,27 +468,23 @@ def register_image(
     metric: bool,
     ground_z: float,
     keep: dict | None = None,
+    features: tuple[np.ndarray, np.ndarray] | None = None,
+    size: tuple[int, int] | None = None,
 ) -> dict:
     """Register one historic image; returns the per-image record (status, pose, intrinsics, counts).
 
-    ``keep``: filled with the photo's features (``kp`` (N, 2), ``desc`` (N, 128)) and, when a pose was found,
-    its PnP inlier correspondences (``inlier_q`` feature indices, ``inlier_pid`` point3D ids), for
-    :func:`propagate`.
+    ``grey`` (H, W) uint8, or None when its ``features`` (kp, desc from :func:`historic_features`) and
+    ``size`` (width, height) are given. ``keep``: filled with the photo's features (``kp`` (N, 2), ``desc``
+    (N, 128)) and, when a pose was found, its PnP inlier correspondences (``inlier_q`` feature indices,
+    ``inlier_pid`` point3D ids), for :func:`propagate`.
     """
-    h, w = grey.shape
-    max_size = 1024 if cfg.naive else cfg.max_image_size
-    n_feat = 4096 if cfg.naive else cfg.max_num_features
+    if features is None:
+        h, w = grey.shape
+        kp, desc = historic_features(grey, cfg)
+    else:
+        (w, h), (kp, desc) = size, features
     ratio = 0.8 if cfg.naive else cfg.ratio_test
     rec: dict = {"width": w, "height": h, "status": "failed"}
-    sift_keys = ("upright", "domain_size_pooling", "estimate_affine_shape")
-    sift = {} if cfg.naive else {k: getattr(cfg, k) for k in sift_keys}
-    kp, desc = extract_sift(
-        preprocess(grey, cfg),
-        max_image_size=max_size,
-        max_num_features=n_feat,
-        border_frac=0.0 if cfg.naive else cfg.border_frac,
-        **sift,
-    )
     rec["num_features"] = len(kp)
     if keep is not None:
         keep.update(kp=kp, desc=desc)
@@ -790,7 +829,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     index = None
     ground_z = ground_height(model)
     records = {}
-    for row in tqdm(list(manifest.itertuples()), desc="register historic", unit="img", disable=None):
+    pending = []
+    for row in manifest.itertuples():
         out = work / f"{row.image_id}.json"
         if out.exists() and not overwrite:
             try:
@@ -800,36 +840,36 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
                     continue
             except ValueError:
                 pass  # a damaged partial result is recomputed
-        if index is None:
-            t0 = time.perf_counter()
-            index = PointIndex.build(model, layout.database)
-            log.info(
-                f"register: index of {len(index.descriptors)} observations built in {time.perf_counter() - t0:.1f} s"
-            )
+        pending.append(row)
+    present = [row for row in pending if layout.abs(row.path).exists()]
+    if present:
         t0 = time.perf_counter()
-        path = layout.abs(row.path)
-        if not path.exists():
-            rec = {
-                "status": "failed",
-                "failure_reason": f"image file {path} is missing",
-                "width": 0,
-                "height": 0,
+        index = PointIndex.build(model, layout.database)
+        log.info(f"register: index of {len(index.descriptors)} observations built in {time.perf_counter() - t0:.1f} s")
+    with _feature_stream([str(layout.abs(r.path)) for r in present], cfg) as features:
+        for row in tqdm(pending, desc="register historic", unit="img", disable=None):
+            t0 = time.perf_counter()
+            path = layout.abs(row.path)
+            if not path.exists():
+                rec = {"status": "failed", "failure_reason": f"image file {path} is missing", "width": 0, "height": 0}
+            else:
+                kp, desc, w, h, extract_s = next(features)
+                keep: dict = {}
+                rec = register_image(None, index, cfg, metric=metric, ground_z=ground_z, keep=keep,
+                                     features=(kp, desc), size=(w, h))  # fmt: skip
+                rec["extract_seconds"] = extract_s
+                _save_keep(work / f"{row.image_id}.npz", keep)
+            rec["seconds"] = time.perf_counter() - t0
+            rec["provenance"] = {
+                "method": method_description(cfg),
+                "reached": "direct" if rec["status"] == "registered" else None,
+                "pose_frame": frame,
             }
-        else:
-            keep: dict = {}
-            rec = register_image(read_grey(path), index, cfg, metric=metric, ground_z=ground_z, keep=keep)
-            _save_keep(work / f"{row.image_id}.npz", keep)
-        rec["seconds"] = time.perf_counter() - t0
-        rec["provenance"] = {
-            "method": method_description(cfg),
-            "reached": "direct" if rec["status"] == "registered" else None,
-            "pose_frame": frame,
-        }
-        rec["settings"] = settings
-        write_json(out, rec)
-        records[row.image_id] = rec
-        if rec["status"] != "registered":
-            log.debug(f"register: {row.image_id}: {rec.get('failure_reason')}")
+            rec["settings"] = settings
+            write_json(work / f"{row.image_id}.json", rec)
+            records[row.image_id] = rec
+            if rec["status"] != "registered":
+                log.debug(f"register: {row.image_id}: {rec.get('failure_reason')}")
 
     n_propagated = 0
     if cfg.propagate and not cfg.naive and any(r["status"] != "registered" for r in records.values()):
