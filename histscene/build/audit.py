@@ -21,7 +21,7 @@ from histscene.build.ingest import read_manifest
 from histscene.build.reconstruct import load_model
 from histscene.build.register import read_registration
 from histscene.config import SceneConfig
-from histscene.geometry import Pose, pose_from_rigid3d, rotation_angle_deg, umeyama
+from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3, rotation_angle_deg
 from histscene.layout import SceneLayout, read_json, write_json
 
 log = logging.getLogger("histscene.audit")
@@ -30,6 +30,7 @@ FALSE_REGISTRATION = (
     5.0,
     2.0,
 )  # (degrees, metres): a registered pose worse than this is a false registration
+BEST_FIT_INLIER_M = 2.0  # the best-fit Sim3 onto the truth ignores contemporary centres farther off than this
 
 
 def _errors(est: dict[str, Pose], truth: dict[str, Pose]) -> pd.DataFrame:
@@ -133,11 +134,17 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     err_c = _errors(cont_est, truth)
     err_h = _errors(hist_est, truth)
     # ... and after a best-fit Sim3 of the model onto the truth (registration error alone)
+    # robust: a contemporary image SfM placed wrongly (a distractor tens of metres off) must not bend the fit
     ids = sorted(cont_est)
-    best = umeyama(np.stack([cont_est[i].centre for i in ids]), np.stack([truth[i].centre for i in ids]))
+    best, fit_inliers = ransac_sim3(
+        np.stack([cont_est[i].centre for i in ids]),
+        np.stack([truth[i].centre for i in ids]),
+        inlier_threshold=BEST_FIT_INLIER_M,
+    )
     fit_c = _errors({i: best.transform_pose(p) for i, p in cont_est.items()}, truth)
     fit_h = _errors({i: best.transform_pose(p) for i, p in hist_est.items()}, truth)
     false_reg = err_h[(err_h.rot_deg > FALSE_REGISTRATION[0]) | (err_h.centre_m > FALSE_REGISTRATION[1])]
+    false_cont = err_c[(err_c.rot_deg > FALSE_REGISTRATION[0]) | (err_c.centre_m > FALSE_REGISTRATION[1])]
 
     report = {
         "frame": "ENU (metres), after the GPS alignment",
@@ -160,6 +167,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             "distractors": int((kind == "distractor").sum()),
             "errors_enu": _stats(err_c, extent),
             "errors_after_best_sim3": _stats(fit_c, extent),
+            "best_sim3_inliers": int(fit_inliers.sum()),
+            "false_registrations": {"count": len(false_cont), "image_ids": false_cont.image_id.tolist()},
         },
         "historic": {
             "images": int((role == "historic").sum()),
@@ -242,8 +251,10 @@ def format_audit(report: dict) -> str:
             f"{t.get('roc_auc_nearest_distance', float('nan')):.2f} for 'sees the landmark' ({t.get('embedder_used')})"
         )
     fr = h["false_registrations"]
+    fc = c.get("false_registrations", {})
     lines.append(
-        f"  false registrations     : {fr['count']} beyond ({fr['threshold']['rotation_deg']}°, "
-        f"{fr['threshold']['centre_m']} m)"
+        f"  false registrations     : {fr['count']} historic beyond ({fr['threshold']['rotation_deg']}°, "
+        f"{fr['threshold']['centre_m']} m); contemporary: {fc.get('count', '?')}"
+        + (f" ({', '.join(fc['image_ids'])})" if fc.get("image_ids") else "")
     )
     return "\n".join(lines)
