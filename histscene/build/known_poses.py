@@ -62,6 +62,17 @@ def can_use_known_poses(manifest: pd.DataFrame) -> bool:
     return bool(with_pano >= 0.5 and posed >= 0.5)
 
 
+def _group_gps_centres(manifest: pd.DataFrame, origin, height_m: float) -> tuple[dict, dict]:
+    """(path -> panorama group, group -> (3,) mean GPS centre in ENU metres, ``height_m`` above the origin)."""
+    groups = pano_groups(manifest)
+    by_group: dict[str, list[np.ndarray]] = {}
+    for path, row in manifest.set_index("path").iterrows():
+        if np.isfinite(row["lat"]) and np.isfinite(row["lon"]):
+            xyz = geodetic_to_enu(row["lat"], row["lon"], origin[2] + height_m, origin)
+            by_group.setdefault(groups[path], []).append(np.asarray(xyz, float).reshape(3))
+    return groups, {g: np.mean(v, axis=0) for g, v in by_group.items()}
+
+
 def _initial_rig_poses(
     recon: pycolmap.Reconstruction, manifest: pd.DataFrame, origin, height_m: float
 ) -> dict[int, np.ndarray]:
@@ -70,13 +81,7 @@ def _initial_rig_poses(
     Sets the frame's ``rig_from_world`` (rig = its reference sensor) and registers it in ``recon``.
     """
     rows = manifest.set_index("path")
-    groups = pano_groups(manifest)
-    centres_by_group: dict[str, list[np.ndarray]] = {}
-    for path, row in rows.iterrows():
-        if np.isfinite(row["lat"]) and np.isfinite(row["lon"]):
-            xyz = geodetic_to_enu(row["lat"], row["lon"], origin[2] + height_m, origin)
-            centres_by_group.setdefault(groups[path], []).append(np.asarray(xyz, float).reshape(3))
-    group_centre = {g: np.mean(v, axis=0) for g, v in centres_by_group.items()}
+    groups, group_centre = _group_gps_centres(manifest, origin, height_m)
     out: dict[int, np.ndarray] = {}
     for frame_id, frame in recon.frames.items():
         ref_cam = frame.rig.ref_sensor_id.id
@@ -201,14 +206,7 @@ def _gps_by_image(recon: pycolmap.Reconstruction, manifest: pd.DataFrame, origin
 
     All frames of a panorama share its mean GPS position; images without GPS are left out.
     """
-    rows = manifest.set_index("path")
-    groups = pano_groups(manifest)
-    by_group: dict[str, list[np.ndarray]] = {}
-    for path, row in rows.iterrows():
-        if np.isfinite(row["lat"]) and np.isfinite(row["lon"]):
-            xyz = geodetic_to_enu(row["lat"], row["lon"], origin[2] + height_m, origin)
-            by_group.setdefault(groups[path], []).append(np.asarray(xyz, float).reshape(3))
-    centre = {g: np.mean(v, axis=0) for g, v in by_group.items()}
+    groups, centre = _group_gps_centres(manifest, origin, height_m)
     return {
         image_id: centre[groups[image.name]]
         for image_id, image in recon.images.items()

@@ -184,7 +184,7 @@ class PointIndex:
     matcher: cv2.FlannBasedMatcher
     # per contemporary image: (keypoints (N, 2) px, uint8 descriptors (N, 128), point3D id per keypoint or -1)
     frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
-    frames_cache: dict = field(default_factory=dict)  # derived look-ups, built on first use
+    lookups: dict = field(default_factory=dict)  # derived look-ups, built on first use
 
     @classmethod
     def build(cls, model: pycolmap.Reconstruction, database_path) -> PointIndex:
@@ -265,12 +265,12 @@ class PointIndex:
 
     def _by_point(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(point ids (P,), positions (P, 3), first observation (P,), observation order (M,)), built once."""
-        if "by_point" not in self.frames_cache:
+        if "by_point" not in self.lookups:
             order = np.argsort(self.point_ids, kind="stable")
             pids, start = np.unique(self.point_ids[order], return_index=True)
             xyz = np.stack([self.xyz[int(p)] for p in pids]) if len(pids) else np.zeros((0, 3))
-            self.frames_cache["by_point"] = (pids, xyz, start, order)
-        return self.frames_cache["by_point"]
+            self.lookups["by_point"] = (pids, xyz, start, order)
+        return self.lookups["by_point"]
 
     def guided_match(
         self,
