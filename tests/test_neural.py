@@ -424,3 +424,84 @@ def test_view_snap_lands_on_an_analytic_surface_with_the_outward_normal():
     assert np.median(level) > -0.3  # the front of the solid (densities grow without bound into it)
     ang = np.degrees(np.arccos(np.clip(cache.normals.astype(float) @ n, -1, 1)))
     assert ang.max() < 2.0
+
+
+# --------------------------------------------------------------------------- contracted space
+
+
+def _contracted_model(box_min=(-4.0, -1.0, 0.0), box_max=(4.0, 1.0, 3.0), n=16):
+    from histscene.neural.model import TensoRF, grid_resolution, grid_span
+
+    cfg = dataclasses.replace(get_preset("tiny"), space="contracted", background="envmap")
+    res = grid_resolution(np.array(box_min), np.array(box_max), n, grid_span(cfg))
+    return TensoRF(cfg, list(box_min), list(box_max), res, num_images=1)
+
+
+def test_contraction_keeps_the_box_and_maps_everything_else_inside_the_grid():
+    model = _contracted_model()
+    assert model.span == 2.0
+    inside = torch.tensor([[-4.0, -1.0, 0.0], [4.0, 1.0, 3.0], [1.0, 0.5, 2.0]])
+    box = (inside - model.box_min) / model.size_m * 2 - 1
+    assert torch.allclose(model.normalise(inside), box / 2)  # the box fills the inner half of the grid
+    assert torch.allclose(model.inner_to_enu(model.normalise(inside)), inside, atol=1e-5)
+    far = torch.tensor([[1e6, 0.0, 1.0], [0.0, -1e6, 1.0], [0.0, 0.0, -1e6], [30.0, -30.0, 40.0]])
+    u = model.normalise(far)
+    assert (u.abs() < 1 + 1e-6).all() and torch.allclose(u[:3].abs().amax(-1), torch.ones(3), atol=1e-4)
+    # per axis: a plane x = c outside the box is one plane of the grid (the VM factors hold it exactly)
+    plane = torch.tensor([[30.0, y, z] for y in (-50.0, 0.0, 7.0) for z in (-5.0, 1.0, 60.0)])
+    assert torch.allclose(model.normalise(plane)[:, 0], model.normalise(plane)[0, 0].expand(9))
+    # monotone outward, and isotropic in metres: 8 m beyond the box is the same depth of the outer shell on
+    # the long x side (half-width 4 m) and on the thin y side (half-width 1 m)
+    xs = torch.tensor([[x, 0.0, 1.0] for x in (5.0, 10.0, 100.0, 1000.0)])
+    assert (torch.diff(model.normalise(xs)[:, 0]) > 0).all()
+    ux = model.normalise(torch.tensor([[4.0 + 8.0, 0.0, 1.5]]))[0, 0]
+    uy = model.normalise(torch.tensor([[0.0, 1.0 + 8.0, 1.5]]))[0, 1]
+    assert torch.isclose(ux, uy)
+
+
+def test_contracted_marching_steps_one_grid_voxel_and_reaches_infinity():
+    model = _contracted_model()
+    origins = torch.tensor([[0.0, -20.0, 1.5], [30.0, 30.0, 1.0]])
+    dirs = torch.nn.functional.normalize(torch.tensor([[0.1, 1.0, 0.02], [-1.0, -1.0, 0.3]]), dim=-1)
+    t, dt, inner_len = model._contracted_samples(origins, dirs, 400, 0.0)
+    assert (dt > 0).all() and (torch.diff(t, dim=-1) >= 0).all()
+    assert (torch.diff(t, dim=-1)[t[:, 1:] < 1e6] > 0).all()  # increasing until the far clamp (1e7 m)
+    u = model.normalise(origins[:, None] + t[..., None] * dirs[:, None])  # (2, 400, 3)
+    res = torch.tensor(model.resolution, dtype=torch.float32)
+    vox = (torch.diff(u, dim=1).abs() * (res - 1) / 2).amax(-1)  # grid voxels crossed per step
+    near = vox[u[:, 1:].abs().amax(-1) < 0.9]
+    # forward Euler on a curved map: within ~30 % (measured 0.43-0.63 voxels at 0.5, worst at the box faces)
+    assert ((near > 0.8 * model.cfg.step_ratio) & (near < 1.35 * model.cfg.step_ratio)).all()
+    assert (u[:, -1].abs().amax(-1) > 0.99).all()  # the march ends at the grid's faces: infinity
+    inside = (origins[0] + t[0, :, None] * dirs[0] - model.box_min).div(model.size_m).sub(0.5).abs().amax(-1) < 0.5
+    assert torch.allclose(dt[0][inside], inner_len[0].expand(int(inside.sum())), rtol=1e-4)  # metric inside
+
+
+def test_contracted_training_renders_and_keeps_the_cache_in_the_box(tmp_path):
+    layout = SceneLayout.of("syn", tmp_path)
+    cams = synthetic.write_scene(layout, num_images=8, width=W, height=H, num_points=200)
+    cfg = _small(steps=12, space="contracted", background="envmap")
+    summary = build_neural_scene(layout, cfg, progress=False)
+    assert summary["status"] == "done"
+    model, _ = load_model(layout)
+    assert model.span == 2.0 and model.resolution[0] > get_preset("tiny").grid_final  # the outer half too
+    name, pose, K = cams[0]
+    out = load_renderer(layout).render(pose, K, W, H)
+    assert np.isfinite(out["rgb"]).all() and out["rgb"].min() >= 0 and out["rgb"].max() <= 1
+    cache = load_ray_cache(layout)
+    lo, hi = model.box_min.numpy(), model.box_max.numpy()
+    assert ((cache.points >= lo - 1e-4) & (cache.points <= hi + 1e-4)).all()
+
+
+def test_distortion_loss_matches_its_definition_and_prefers_one_compact_surface():
+    from histscene.neural.model import TensoRF
+
+    w = torch.rand(5, 16, generator=torch.Generator().manual_seed(0)) / 8
+    s = (torch.arange(16) + 0.5) / 16
+    brute = (w[:, :, None] * w[:, None, :] * (s[:, None] - s[None, :]).abs()).sum((1, 2)) + (w**2).sum(-1) / 48
+    assert torch.isclose(TensoRF.distortion(w), brute.mean(), rtol=1e-5)
+    one = torch.zeros(1, 16)
+    one[0, 7] = 0.9
+    two = torch.zeros(1, 16)
+    two[0, 2] = two[0, 12] = 0.45  # the same opacity split between a floater and the surface
+    assert TensoRF.distortion(one) < TensoRF.distortion(two)

@@ -72,6 +72,11 @@ class TensorfConfig:
     # there (demo: 98th z percentile 14.5 m; the attic ends at 18 m, its sculpture at 21.5 m; at 0.25 the box
     # cut the attic, whose remaining slab was fitted as fog, with 17 % of the cache normals flipped)
     landmark_margin_top: float = 0.5
+    # what the grid covers (histscene.neural.model.SPACES): "box" the box only, rays leaving it see the
+    # background; "contracted" also everything around it, per-axis contracted (mip-NeRF 360 style): the
+    # square's pavement and facades get geometry and parallax instead of a direction-only background
+    space: str = "box"
+    contract_outer: float = 1.0  # "contracted": grid half-widths given to the outside (1: half the grid)
     box_percentiles: tuple[float, float] = (2.0, 98.0)  # robust scene box from the sparse points, per axis
     box_margin: float = 0.10  # box grown by this share of its size on each side (SfM points are sparse)
     min_points: int = 20  # fewer sparse points than this cannot define a box: a clear error
@@ -128,6 +133,7 @@ class TensorfConfig:
     # the initial fog, not empty space. These act on the rendered sample opacities instead (0: off).
     alpha_l1_weight: float = 0.0  # x mean over rays of the sum of sample alphas: empty space -> 0
     alpha_entropy_weight: float = 0.0  # x mean over rays of the summed binary entropy of sample alphas (-> 0/1)
+    distortion_weight: float = 0.0  # x mip-NeRF 360's distortion loss on the compositing weights (0: off)
     reg_start: int = 0  # step the two opacity regularisers start at (geometry forms from the fog first)
     # TensoRF uses TV only for forward-facing scenes (LLFF: 1.0). Measured here: at 0.1 its gradient outweighs
     # the photometric one ~30x on a fresh grid and training stalls at the background-only PSNR.
@@ -194,26 +200,32 @@ PRESETS: dict[str, TensorfConfig] = {
         # from a camera lies in that fog (measured: 15 % of points near a surface vs > 50 %)
         ray_cache=RayCacheConfig(num_points=200, epochs=2, rounds=10, samples_per_ray=8, snap_mode="normal"),
     ),
-    # minutes on 2 CPU cores: METHOD.md's scale-down (grid 48^3 -> ~128^3, components 8/24, MLP 64)
+    # minutes on 2 CPU cores: METHOD.md's scale-down (grid 48^3 -> 100^3 in the box, components 8/16, MLP 64)
     "cpu": TensorfConfig(
         name="cpu",
         max_image_size=160,  # px: 160x120 training images keep ~0.5 M rays for ~100 photos
+        # the box (the landmark) keeps 48^3 -> 100^3 voxels; "contracted" doubles each axis for the outside.
+        # Measured on the default demo (docs/NEURAL.md): 1500 steps to 100^3 gave the cache better normals than
+        # 3000 to 128^3 (28.7 vs 35.2 deg) at the same held-out PSNR (17.3 vs 17.0 dB) in half the time
         grid_init=48,
-        grid_final=128,
-        upsample_steps=(400, 800, 1200, 1800),
+        grid_final=100,
+        upsample_steps=(400, 800, 1200),
         # earlier than TensoRF's 2000/4000: pruning the emptied sky halves the samples (measured)
-        alpha_mask_steps=(250, 600, 1500),
+        alpha_mask_steps=(250, 600),
         density_components=8,
         app_components=16,
         mlp_width=64,
         step_ratio=1.0,  # one voxel per step: half the samples of TensoRF's 0.5 (measured: shading dominates)
         max_samples=128,
         envmap_height=32,
-        # measured on the default demo (docs/NEURAL.md, runs 8 / 10): against envmap without the gain,
-        # +0.3 dB held-out, +0.7 dB gain-fitted, cache 84 % vs 77 % near a surface, normals 66 vs 71 deg
-        background="envmap_ground",
-        colour_gain=True,
-        steps=3000,
+        # the square's pavement and facades in the grid (contracted) and the sky as an env map: measured on the
+        # default demo against the landmark box with the ground-plane background (docs/NEURAL.md, runs 8 / 11):
+        # normals 66 -> 35 deg, cache 84 -> 90 % near a surface, depth error 2.0 -> 0.8 m, PSNR 17.2 -> 17.0 dB
+        space="contracted",
+        background="envmap",
+        colour_gain=True,  # runs 8 / 10: +0.3 dB held-out, +0.7 dB gain-fitted, cache 84 % vs 77 %
+        distortion_weight=0.01,  # mip-NeRF 360's weight; run 13 vs 12: depth error 1.31 -> 0.96 m
+        steps=1500,
         batch_rays=512,  # measured ~2 s/step at 1024 rays x 128 samples on 2 shared cores: halved
         # the synthetic scene grew sky-coloured floaters in the empty top of the box without these (measured)
         init_alpha=0.003,  # a thinner start leaves the sky to the env map from step 0 (measured)

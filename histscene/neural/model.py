@@ -5,11 +5,22 @@ box, ``[-1, 1]`` per axis (``align_corners=True`` grid sampling). Density ``sigm
 one box unit is half the largest side of the box; a sample of length ``delta`` metres has
 ``alpha = 1 - exp(-sigma * delta / unit_m * distance_scale)`` (TensoRF's distance_scale = 25).
 
-Rays leaving the box see a background model (``BACKGROUNDS``): street-level photographs are not
-object-centric, most pixels of a street view show sky and far facades that no box of reasonable size
-contains. The default is a learned equirectangular environment map indexed by the ray direction: it costs one
-bilinear lookup per ray, cannot hide scene geometry (it does not depend on the ray origin, so it cannot fit
-parallax), and gives the sky a smooth, well-posed model.
+Space (``cfg.space``). ``box``: the grid fills the box; rays leaving it see the background. ``contracted``:
+the grid also covers everything around the box, as mip-NeRF 360 does for unbounded scenes, but with a
+*per-axis* contraction so that axis-aligned planes (the ground, a square's facades) stay axis-aligned planes,
+which the plane/line factors represent exactly: with ``x`` the box coordinate in ``[-1, 1]`` per axis,
+``u = x`` inside and ``u = sign(x) * (1 + b * (1 - 1/q))``, ``q = 1 + (|x| - 1) / L``, outside
+(``b = contract_outer``; ``L`` one box unit, half the largest box side, on every axis), so
+``u`` spans ``(-(1 + b), 1 + b)`` and infinity maps to the grid's faces. Rays are marched one step per
+``step_ratio`` contracted voxels (the step in metres grows with ``q**2`` outside the box), and ``sigma`` is
+a density per contracted length there (each outside step counts as the metres it would cross inside),
+a reparametrisation that leaves the compositing weights unchanged.
+
+Rays leaving the box (or, contracted, the far faces of the grid) see a background model (``BACKGROUNDS``):
+street-level photographs are not object-centric, most pixels of a street view show sky and far facades that
+no box of reasonable size contains. The default is a learned equirectangular environment map indexed by the
+ray direction: it costs one bilinear lookup per ray, cannot hide scene geometry (it does not depend on the
+ray origin, so it cannot fit parallax), and gives the sky a smooth, well-posed model.
 """
 
 from __future__ import annotations
@@ -28,11 +39,25 @@ VEC_IDS = (2, 1, 0)  # line axes paired with them: Z, Y, X
 WEIGHT_THRESHOLD = 1e-4  # TensoRF rayMarch_weight_thres: samples below it skip the shading MLP
 
 
-def grid_resolution(box_min: np.ndarray, box_max: np.ndarray, n_per_side: int) -> list[int]:
-    """Voxels per axis for ``n_per_side**3`` cubic voxels filling the box (TensoRF N_to_reso)."""
+SPACES = ("box", "contracted")  # TensorfConfig.space: what the grid covers (module docstring)
+
+
+def grid_span(cfg: TensorfConfig) -> float:
+    """Half-width of the grid in contracted units: 1 for ``box``, ``1 + contract_outer`` for ``contracted``."""
+    if cfg.space not in SPACES:
+        raise ValueError(f"unknown neural space {cfg.space!r}; known: {', '.join(SPACES)}")
+    return 1.0 + cfg.contract_outer if cfg.space == "contracted" else 1.0
+
+
+def grid_resolution(box_min: np.ndarray, box_max: np.ndarray, n_per_side: int, span: float = 1.0) -> list[int]:
+    """Voxels per axis for ``n_per_side**3`` cubic voxels filling the box (TensoRF N_to_reso).
+
+    ``span`` > 1 (contracted space): the grid reaches ``span`` box half-widths per side, with the box itself
+    keeping the voxels of ``n_per_side``.
+    """
     size = np.asarray(box_max, float) - np.asarray(box_min, float)
     voxel = (np.prod(size) / n_per_side**3) ** (1 / 3)
-    return [max(2, int(round(s / voxel))) for s in size]
+    return [max(2, int(round(span * s / voxel))) for s in size]
 
 
 def upsample_schedule(cfg: TensorfConfig) -> list[int]:
@@ -207,6 +232,7 @@ class TensoRF(nn.Module):
         self.register_buffer("box_max", torch.as_tensor(np.asarray(box_max), dtype=torch.float32))
         self.register_buffer("alpha_mask", torch.ones(1, 1, 1, 1, 1))  # (1, 1, Z, Y, X) occupancy, 1 = keep
         self.resolution = list(resolution)
+        self.span = grid_span(cfg)
         shift = cfg.density_shift
         if shift is None:  # softplus^-1 of the density giving one step the opacity init_alpha
             sigma0 = -math.log(1 - cfg.init_alpha) / (self.step_m / self.unit_m * cfg.distance_scale)
@@ -266,8 +292,9 @@ class TensoRF(nn.Module):
 
     @property
     def voxel_m(self) -> float:
-        """Mean voxel side at the current resolution, metres."""
-        return float((self.size_m / torch.tensor(self.resolution, dtype=torch.float32)).mean())
+        """Mean voxel side inside the box at the current resolution, metres."""
+        res = torch.tensor(self.resolution, dtype=torch.float32, device=self.size_m.device)
+        return float((self.size_m * self.span / res).mean())
 
     @property
     def step_m(self) -> float:
@@ -290,8 +317,49 @@ class TensoRF(nn.Module):
 
     # ------------------------------------------------------------------ fields
     def normalise(self, xyz: torch.Tensor) -> torch.Tensor:
-        """ENU metres (N, 3) -> box coordinates in [-1, 1] (N, 3)."""
-        return (xyz - self.box_min) / self.size_m * 2 - 1
+        """ENU metres (N, 3) -> grid coordinates in [-1, 1] (N, 3): the box's, or contracted (``space``)."""
+        x = (xyz - self.box_min) / self.size_m * 2 - 1
+        if self.span == 1:
+            return x
+        q = 1 + (x.abs() - 1).clamp_min(0) / self.contract_length
+        u = torch.where(x.abs() <= 1, x, torch.sign(x) * (1 + (self.span - 1) * (1 - 1 / q)))
+        return u / self.span
+
+    @property
+    def contract_length(self) -> torch.Tensor:
+        """Per axis (3,), in box coordinates: the length outside the box that takes half the outer grid.
+
+        One box unit (half the largest side) on every axis: the contraction is isotropic in metres, so a
+        thin box (the demo gate's 17 m depth) does not crush the pavement in front of it.
+        """
+        return self.size_m.max() / self.size_m
+
+    def inner_to_enu(self, xn: torch.Tensor) -> torch.Tensor:
+        """Grid coordinates (N, 3) of points inside the box -> ENU metres (N, 3) (inverse of ``normalise``)."""
+        return self.box_min + (xn * self.span + 1) / 2 * self.size_m
+
+    def _contracted_samples(self, origins, dirs, n, shift):
+        """Sample distances (B, n) metres and per-ray sample length (B,) in inner metres, contracted space.
+
+        Each step advances ``step_ratio`` voxels of the contracted grid along the ray's dominant axis; the
+        sample length used for alpha is what that step would cross inside the box (constant per ray).
+        """
+        res = torch.tensor(self.resolution, dtype=torch.float32, device=origins.device)
+        per_m = (res - 1) / (self.size_m * self.span)  # contracted voxels per metre, inside the box
+        g0 = (dirs.abs() * per_m).amax(-1)  # (B,) voxels per metre along the ray, inside
+        b, length = self.span - 1, self.contract_length
+        t = torch.full((len(origins),), self.step_m, device=origins.device)
+        ts, dts = [], []
+        for _ in range(n):
+            x = ((origins + t[:, None] * dirs) - self.box_min) / self.size_m * 2 - 1
+            q = 1 + (x.abs() - 1).clamp_min(0) / length
+            c = torch.where(x.abs() <= 1, torch.ones_like(x), b / (length * q.square()))  # du/dx
+            g = (dirs.abs() * c * per_m).amax(-1).clamp_min(1e-9)
+            dt = (self.cfg.step_ratio / g).clamp_max(1e5)
+            ts.append(t + shift * dt)
+            dts.append(dt)
+            t = (t + dt).clamp_max(1e7)
+        return torch.stack(ts, -1), torch.stack(dts, -1), self.cfg.step_ratio / g0
 
     def _features(self, xn: torch.Tensor, planes, lines) -> list[torch.Tensor]:
         out = []
@@ -355,6 +423,10 @@ class TensoRF(nn.Module):
         alpha = alpha.view(1, 1, res[2], res[1], res[0])
         alpha = F.max_pool3d(alpha, kernel_size=3, padding=1, stride=1)
         self.alpha_mask = (alpha > self.cfg.alpha_mask_threshold).float()
+        if self.span > 1:  # keep the points at infinity (the grid's faces) empty: the env map is the sky
+            self.alpha_mask[..., [0, -1], :, :] = 0
+            self.alpha_mask[..., :, [0, -1], :] = 0
+            self.alpha_mask[..., :, :, [0, -1]] = 0
         return float(self.alpha_mask.mean())
 
     # ------------------------------------------------------------------ rendering
@@ -383,7 +455,13 @@ class TensoRF(nn.Module):
         compositing ``weights`` (B, n) and the sample distances ``t`` (B, n) metres.
         """
         b = len(origins)
-        if t_range is None:
+        shift = torch.rand(b, 1, generator=jitter).to(origins.device) if jitter is not None else 0.5
+        if t_range is None and self.span > 1:
+            n = n_samples or self.cfg.max_samples
+            t, _, inner_len = self._contracted_samples(origins, dirs, n, shift[:, 0] if jitter is not None else 0.5)
+            far = t[:, -1]
+            steps = inner_len
+        elif t_range is None:
             safe = torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
             t0 = (self.box_min - origins) / safe
             t1 = (self.box_max - origins) / safe
@@ -396,10 +474,10 @@ class TensoRF(nn.Module):
             near, far = t_range
             n = n_samples or self.cfg.ray_cache.samples_per_ray
             steps = (far - near) / n
-        offs = torch.arange(n, device=origins.device, dtype=torch.float32)[None, :]
-        shift = torch.rand(b, 1, generator=jitter).to(origins.device) if jitter is not None else 0.5
-        offs = offs + shift  # stratified in training, mid-point otherwise
-        t = near[:, None] + offs * steps[:, None]  # (B, n)
+        if t_range is not None or self.span == 1:
+            offs = torch.arange(n, device=origins.device, dtype=torch.float32)[None, :]
+            offs = offs + shift  # stratified in training, mid-point otherwise
+            t = near[:, None] + offs * steps[:, None]  # (B, n)
         valid = t <= far[:, None]
         xyz = origins[:, None, :] + t[..., None] * dirs[:, None, :]
         xn = self.normalise(xyz)
@@ -457,6 +535,24 @@ class TensoRF(nn.Module):
         a = alpha.clamp(eps, 1 - eps)
         h = -(a * torch.log(a) + (1 - a) * torch.log(1 - a))
         return torch.where(alpha > eps, h, torch.zeros_like(h)).sum(-1).mean()
+
+    @staticmethod
+    def distortion(weights: torch.Tensor) -> torch.Tensor:
+        """mip-NeRF 360's distortion loss on compositing ``weights`` (B, n) of equally spaced samples.
+
+        Mean over rays of ``sum_ij w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 ds``, ``s_i = (i + 1/2) / n``: it
+        pulls each ray's weight into one compact interval (floaters in front of a training camera spread
+        it). In O(n) with prefix sums. The samples are equally spaced in box voxels (``box``) or contracted
+        voxels (``contracted``), which is the parametrisation mip-NeRF 360 regularises in.
+        """
+        n = weights.shape[-1]
+        s = (torch.arange(n, device=weights.device, dtype=weights.dtype) + 0.5) / n
+        ws = weights * s
+        w_before = torch.cumsum(weights, -1) - weights
+        ws_before = torch.cumsum(ws, -1) - ws
+        inter = 2 * (weights * (s * w_before - ws_before)).sum(-1)
+        intra = (weights.square()).sum(-1) / (3 * n)
+        return (inter + intra).mean()
 
     @staticmethod
     def _tv(planes) -> torch.Tensor:

@@ -83,11 +83,16 @@ def _initial_points(model: TensoRF, n: int, g: torch.Generator) -> torch.Tensor:
     lo, size = model.box_min.cpu(), model.size_m.cpu()
     mask = model.alpha_mask.cpu()
     if mask.numel() > 1 and mask.sum() > 0:
-        zyx = mask[0, 0].nonzero().float()  # (M, 3) voxel indices (z, y, x)
-        pick = zyx[torch.randint(0, len(zyx), (n,), generator=g)]
         dims = torch.tensor(mask.shape[2:][::-1], dtype=torch.float32)  # X, Y, Z sample counts
-        xyz_idx = pick.flip(1) + torch.rand(n, 3, generator=g) - 0.5
-        return lo + (xyz_idx / (dims - 1)).clamp(0, 1) * size
+        zyx = mask[0, 0].nonzero().float()  # (M, 3) voxel indices (z, y, x)
+        xn = zyx.flip(1) / (dims - 1) * 2 - 1  # grid coordinates in [-1, 1]
+        inside = ((xn * model.span).abs() <= 1).all(-1)  # contracted space: the box's voxels only
+        if inside.any():
+            zyx = zyx[inside]
+            pick = zyx[torch.randint(0, len(zyx), (n,), generator=g)]
+            xyz_idx = pick.flip(1) + torch.rand(n, 3, generator=g) - 0.5
+            xn = (xyz_idx / (dims - 1) * 2 - 1).clamp(-1 / model.span, 1 / model.span)
+            return lo + (xn * model.span + 1) / 2 * size  # model.inner_to_enu on the CPU
     return lo + torch.rand(n, 3, generator=g) * size
 
 

@@ -13,7 +13,7 @@ from tqdm import tqdm
 from histscene.layout import SceneLayout, atomic_path, write_json
 from histscene.neural.config import TensorfConfig, get_preset
 from histscene.neural.data import SceneData, View, load_scene
-from histscene.neural.model import TensoRF, grid_resolution, upsample_schedule
+from histscene.neural.model import TensoRF, grid_resolution, grid_span, upsample_schedule
 
 log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = "histscene-tensorf/1"
@@ -197,7 +197,7 @@ def train(
         cfg,
         data.box_min,
         data.box_max,
-        grid_resolution(data.box_min, data.box_max, cfg.grid_init),
+        grid_resolution(data.box_min, data.box_max, cfg.grid_init, grid_span(cfg)),
         data.num_images,
     )
     extent = getattr(model.background, "extent", None)  # the flat-ground backgrounds: their plane / room
@@ -251,7 +251,7 @@ def train(
             t0 = time.perf_counter()
             if step in cfg.upsample_steps:
                 n = schedule[cfg.upsample_steps.index(step)]
-                model.upsample(grid_resolution(data.box_min, data.box_max, n))
+                model.upsample(grid_resolution(data.box_min, data.box_max, n, grid_span(cfg)))
                 opt = _optimiser(model, cfg, decay**step)  # new tensors: Adam restarts at the decayed rate
             if step in cfg.alpha_mask_steps:
                 kept = model.update_alpha_mask()
@@ -271,6 +271,8 @@ def train(
                 loss = loss + cfg.alpha_l1_weight * model.alpha_l1(out["alpha"])
             if step >= cfg.reg_start and cfg.alpha_entropy_weight:
                 loss = loss + cfg.alpha_entropy_weight * model.alpha_entropy(out["alpha"])
+            if step >= cfg.reg_start and cfg.distortion_weight:
+                loss = loss + cfg.distortion_weight * model.distortion(out["weights"])
             if cfg.tv_weight_density:
                 loss = loss + cfg.tv_weight_density * model.tv_density()
             if cfg.tv_weight_app:
