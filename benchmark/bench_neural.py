@@ -10,6 +10,7 @@ Writes ``benchmark/results/neural_<scene>_<preset>.json`` and a PSNR-vs-minutes 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -147,8 +148,23 @@ def main() -> None:
         help="keep the scene and a finished checkpoint of this preset (rebuild only the ray cache if its "
         "settings changed); training figures then come from that checkpoint's report",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a preset field (VALUE as JSON, else a string), e.g. --set space=contracted",
+    )
+    ap.add_argument("--tag", help="suffix of the results files (an A/B run beside the preset's own)")
     args = ap.parse_args()
     cfg = get_preset(args.preset)
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in {f.name for f in dataclasses.fields(cfg)}:
+            ap.error(f"--set {item}: {key!r} is not a TensorfConfig field")
+        with contextlib.suppress(json.JSONDecodeError):  # not JSON: the string itself
+            value = json.loads(value)
+        cfg = dataclasses.replace(cfg, **{key: tuple(value) if isinstance(value, list) else value})
     if args.steps:
         cfg = dataclasses.replace(
             cfg,
@@ -165,6 +181,7 @@ def main() -> None:
         synthetic.write_scene(layout, num_images=args.images, width=320, height=240, num_points=800)
     elif args.scene.startswith("demo"):
         write_demo_truth_model(layout, "tiny" if args.scene == "demo-tiny" else "default")
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     summary = build_neural_scene(layout, cfg, overwrite=not args.reuse, progress=False)
     wall = time.perf_counter() - t0
@@ -184,6 +201,12 @@ def main() -> None:
         times.append(time.perf_counter() - t)
 
     dist_fn, normal_fn, scene_extent = truth_geometry(args.scene, layout)
+    edge_fn = None
+    if args.scene.startswith("demo"):
+        from histscene.demo.scene import load_scene, near_an_edge
+
+        demo = load_scene(layout.truth_scene)
+        edge_fn = lambda p: near_an_edge(demo, p, margin_m=0.15)  # noqa: E731
     cache = load_ray_cache(layout)
     if scene_extent is None:
         scene_extent = float((box_max - box_min).max())
@@ -193,15 +216,20 @@ def main() -> None:
     n_rep = cache.normals[cache.point_index]
     hemi = (n_rep * cache.directions).sum(1)
 
+    load_end, busy = os.getloadavg()[0], (os.cpu_count() or 1) + 0.5  # this run itself loads every core
     depth_err = heldout_depth_error(layout, cfg, true_depth_fn(args.scene, layout))
     out = {
         "heldout_depth": depth_err,
-        "reused_checkpoint": bool(args.reuse),  # True: training figures (and peak RSS) not from this run
+        # True: the training figures (and the peak RSS) come from an earlier run's checkpoint
+        "reused_checkpoint": summary.get("status") == "skipped",
         "scene": args.scene,
         "preset": args.preset,
         "steps": cfg.steps,
-        "machine": f"{platform.machine()} {platform.processor()}, 2 CPU cores SHARED with other jobs, niced "
-        f"(load average at the end {os.getloadavg()[0]:.1f}: timings are pessimistic)",
+        "machine": f"{platform.machine()} {platform.processor()}, {os.cpu_count()} CPU cores, load average "
+        f"{load_start:.1f} at the start and {load_end:.1f} at the end"
+        + (" (other jobs shared the cores: timings are pessimistic)" if max(load_start, load_end) > busy else ""),
+        "overrides": args.set,  # preset fields changed with --set
+        "space": cfg.space,
         "box_mode": cfg.box_mode,
         "background": cfg.background,
         "box_enu_m": report["box_enu_m"],
@@ -225,13 +253,25 @@ def main() -> None:
             "share_within_2pct_box_side": float(np.mean(d <= 0.02 * float((box_max - box_min).max()))),
             "median_surface_distance_m": float(np.median(d)),
             "median_normal_error_deg": float(np.median(ang)),
+            # demo: split by whether another face of a different orientation lies within 0.15 m of the nearest
+            # one (edges, corners, overlapping primitives: the "true normal" is ambiguous there); the
+            # headline above counts every point
+            **(
+                {
+                    "share_points_near_an_edge": float(np.mean(edge := edge_fn(cache.points.astype(float)))),
+                    "median_normal_error_deg_near_edges": float(np.median(ang[edge])) if edge.any() else None,
+                    "median_normal_error_deg_elsewhere": float(np.median(ang[~edge])) if (~edge).any() else None,
+                }
+                if edge_fn
+                else {}
+            ),
             "min_u_dot_n": float(hemi.min()),
             "all_rays_in_hemisphere": bool((hemi > 0).all()),
         },
         "summary": summary,
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = f"neural_{args.scene}_{args.preset}"
+    stem = f"neural_{args.scene}_{args.preset}{'_' + args.tag if args.tag else ''}"
     write_json(RESULTS / f"{stem}.json", out)
     import matplotlib
 

@@ -274,6 +274,16 @@ def test_surface_distance_and_normals():
     np.testing.assert_allclose(surface_normal_at(scene, pts), [[0, -1, 0], [0, 0, 1], [-1, 0, 0]], atol=1e-12)
 
 
+def test_points_near_an_edge_are_told_from_points_on_a_face():
+    from histscene.demo.scene import near_an_edge
+
+    scene = build_scene(0)
+    # on the plinth's south face (0.3 m and 0.05 m in front of it), and 5 cm from its south-west vertical edge
+    pts = np.array([[0.0, -4.3, 0.6], [0.0, -4.05, 0.6], [-13.05, -4.05, 0.6]])
+    assert near_an_edge(scene, pts, margin_m=0.15).tolist() == [False, False, True]
+    assert near_an_edge(scene, pts[:2], margin_m=1.0).all()  # the ground and the plinth top within 1 m more
+
+
 def test_scene_json_round_trip(tiny):
     _, _, _, loaded = tiny
     fresh = build_scene(0)

@@ -237,6 +237,28 @@ def point_surface_distance(scene: DemoScene, points: np.ndarray, *, epoch: str =
     return d
 
 
+def near_an_edge(
+    scene: DemoScene, points: np.ndarray, *, margin_m: float = 0.15, epoch: str = "contemporary", chunk: int = 2048
+) -> np.ndarray:
+    """Whether a face of another orientation (normals > ~25 deg apart) lies within ``margin_m`` metres of the
+    nearest face's distance, for each point (N, 3) ENU; (N,) bool. There the "true normal" of a point is
+    ambiguous: an edge, a corner, or overlapping primitives."""
+    points = np.asarray(points, float).reshape(-1, 3)
+    o, u, v, n = _face_arrays(scene, epoch)
+    uu, vv = (u * u).sum(1), (v * v).sum(1)
+    out = np.empty(len(points), bool)
+    for s in range(0, len(points), chunk):
+        p = points[s : s + chunk, None, :] - o[None]
+        a = np.clip((p * u[None]).sum(-1) / uu, 0, 1)
+        b = np.clip((p * v[None]).sum(-1) / vv, 0, 1)
+        d = np.linalg.norm(p - a[..., None] * u[None] - b[..., None] * v[None], axis=-1)  # (P, F)
+        nearest = d.argmin(1)
+        close = d <= d[np.arange(len(d)), nearest][:, None] + margin_m
+        other = (n[nearest] @ n.T) < 0.9
+        out[s : s + chunk] = (close & other).any(1)
+    return out
+
+
 def surface_normal_at(scene: DemoScene, points: np.ndarray, *, epoch: str = "contemporary") -> np.ndarray:
     """Outward unit normal (N, 3), ENU, of the nearest face of ``epoch`` to each point (N, 3)."""
     _, i, n = _nearest_face(scene, points, epoch)
