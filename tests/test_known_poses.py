@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from histscene.build import align, ingest, reconstruct
-from histscene.build.known_poses import _epipolar_matches, can_use_known_poses
+from histscene.build.known_poses import _epipolar_matches, can_use_known_poses, rotation_at_centre
 from histscene.build.rigs import cam_from_enu_heading
 from histscene.build.run import local_scene_config
 from histscene.config import ReconstructConfig
@@ -44,7 +44,7 @@ def panorama_scene(tmp_path_factory):
             pose = Pose.from_centre(cam_from_enu_heading(heading), centre)
             rgb = render_view(world, pose, k, W, H)["rgb"]
             Image.fromarray(rgb).save(root / "c" / name)
-            recorded = "225:270" if (p, j) == (4, 4) else f"{(heading + yaw_error) % 360:.2f}"
+            recorded = "285:315" if (p, j) == (4, 4) else f"{(heading + yaw_error) % 360:.2f}"  # p4_4: 300
             rows.append({"image": name, "lat": lat, "lon": lon, "heading_deg": recorded, "pano_id": f"P{p}"})
             truth[name] = centre
     Image.fromarray(rgb).save(root / "h" / "old.png")
@@ -83,11 +83,21 @@ def test_known_poses_put_the_frames_in_one_metric_model(panorama_scene):
             row = manifest.loc[image.name]
             gps.append(np.asarray(geodetic_to_enu(row["lat"], row["lon"], 0.0, origin), float).reshape(3))
     got, want, gps = np.array(got), np.array(want), np.array(gps)
-    # frames of one panorama (its rig) keep one centre; p4_4 (heading range) is registered by PnP on its own
+    # frames of one panorama (its rig) keep one centre; p4_4 (heading range) is registered at that centre,
+    # its rotation solved alone (rotation_at_centre), and the bundle adjustment keeps it there
     for p in range(len(CENTRES)):
-        members = [g for n, g in zip(names, got, strict=True) if n.startswith(f"p{p}_") and n != "p4_4.png"]
+        members = [g for n, g in zip(names, got, strict=True) if n.startswith(f"p{p}_")]
         if len(members) > 1:
             assert np.ptp(np.array(members), axis=0).max() < 0.3
+    assert summary["known_poses"]["frames_registered_at_panorama_centre"] >= 1
+    by_name = {im.name.split("local-")[-1]: im for im in model.images.values() if im.has_pose}
+    assert "p4_4.png" in by_name and "p4_0.png" in by_name
+    rel = (
+        by_name["p4_4.png"].cam_from_world().rotation.matrix()
+        @ by_name["p4_0.png"].cam_from_world().rotation.matrix().T
+    )
+    true_rel = cam_from_enu_heading(HEADINGS[4]) @ cam_from_enu_heading(HEADINGS[0]).T
+    assert np.degrees(np.arccos(np.clip((np.trace(rel @ true_rel.T) - 1) / 2, -1, 1))) < 1.0
     # the GPS position priors fix the gauge: the model sits on the GPS in the scene's ENU frame without any
     # similarity (horizontal offsets ~ the 1 m GPS noise), and its scale is the GPS's own (the least-squares
     # similarity of the true layout onto the noisy GPS), not a drift of the bundle adjustment
@@ -133,3 +143,53 @@ def test_guided_matching_keeps_only_epipolar_consistent_descriptor_matches():
     # a wrong pose (camera 2 yawed 20° more) puts the true correspondences off the band
     wrong = fmat @ (k @ cam_from_enu_heading(20.0) @ np.linalg.inv(k))
     assert len(_epipolar_matches(x1.astype(np.float32), desc, xy2, d2, wrong / np.linalg.norm(wrong), cfg)) < 20
+
+
+def test_rotation_at_a_known_centre_from_two_point_ransac():
+    rng = np.random.default_rng(0)
+    r_true = cam_from_enu_heading(37.0)
+    dirs = rng.normal(size=(60, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    bearings = dirs @ r_true.T + rng.normal(0, 1e-3, (60, 3))  # ~0.06 deg of noise
+    bearings[:25] = rng.normal(size=(25, 3))  # 25 of 60 correspondences wrong
+    bearings /= np.linalg.norm(bearings, axis=1, keepdims=True)
+    r, inliers = rotation_at_centre(bearings, dirs, max_angle_rad=np.radians(0.5), iterations=200, rng=rng)
+    assert inliers[25:].all() and inliers[:25].sum() <= 2
+    assert np.degrees(np.arccos(np.clip((np.trace(r @ r_true.T) - 1) / 2, -1, 1))) < 0.1
+    assert np.isclose(np.linalg.det(r), 1.0)
+    none, mask = rotation_at_centre(bearings[:1], dirs[:1], max_angle_rad=0.01, iterations=10, rng=rng)
+    assert none is None and not mask.any()
+
+
+def test_heading_ranges_are_read_from_the_gps_file_and_checked_with_wrap():
+    from histscene.build.rigs import heading_in_range, heading_of, heading_ranges
+    from histscene.sources.local import _heading_range
+
+    assert _heading_range("225:270") == [225.0, 270.0] and _heading_range("350:10") == [350.0, 10.0]
+    assert _heading_range("45") is None and _heading_range("a:b") is None and _heading_range(float("nan")) is None
+    manifest = pd.DataFrame(
+        {"path": ["a", "b"], "extra": ['{"pano_id": "P", "heading_range_deg": [350.0, 10.0]}', '{"pano_id": "P"}']}
+    )
+    assert heading_ranges(manifest) == {"a": (350.0, 10.0)}
+    assert heading_in_range(355.0, (350.0, 10.0), 0.0) and heading_in_range(5.0, (350.0, 10.0), 0.0)
+    assert not heading_in_range(30.0, (350.0, 10.0), 10.0) and heading_in_range(19.0, (350.0, 10.0), 10.0)
+    assert heading_in_range(230.0, (225.0, 270.0), 0.0) and not heading_in_range(300.0, (225.0, 270.0), 10.0)
+    for heading in (0.0, 45.0, 300.0):
+        assert np.isclose(heading_of(cam_from_enu_heading(heading)), heading)
+
+
+def test_a_rotation_outside_the_prior_is_not_returned():
+    rng = np.random.default_rng(1)
+    r_true = cam_from_enu_heading(120.0)
+    dirs = rng.normal(size=(40, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    bearings = dirs @ r_true.T
+    from histscene.build.rigs import heading_in_range, heading_of
+
+    def facing(lo, hi):
+        return lambda r: heading_in_range(heading_of(r), (lo, hi), 5.0)
+
+    r, inl = rotation_at_centre(bearings, dirs, max_angle_rad=0.01, iterations=100, rng=rng, allowed=facing(100, 140))
+    assert r is not None and inl.all()
+    r, inl = rotation_at_centre(bearings, dirs, max_angle_rad=0.01, iterations=100, rng=rng, allowed=facing(225, 270))
+    assert r is None or inl.sum() < 3  # only chance hypotheses remain: no supported pose

@@ -16,9 +16,11 @@ corrected:
    ``prior_sigma_up_m``; the priors fix the gauge, so scale and position do not drift); outlier points
    are filtered, tracks completed, merged and retriangulated with tightening thresholds,
    ``known_pose_rounds`` times;
-4. frames without a heading (a heading range in the source) are registered by PnP against the triangulated
-   points (COLMAP's incremental registration continuing from this model); duplicates of a registered frame
-   take its pose;
+4. frames without a heading (a heading range in the source) share their panorama's centre: where it is
+   known, only their rotation is solved, from the 2D-3D correspondences with the centre fixed
+   (``rotation_at_centre``: 3 unknowns, two-point RANSAC); elsewhere they are registered by PnP against
+   the triangulated points (COLMAP's incremental registration continuing from this model); duplicates of a
+   registered frame take its pose;
 5. rig frames whose images end up with fewer than ``known_pose_min_frame_points`` observations keep no pose
    (nothing supports them beyond GPS).
 
@@ -41,7 +43,14 @@ import pandas as pd
 import pycolmap
 from tqdm import tqdm
 
-from histscene.build.rigs import cam_from_enu_heading, duplicate_primary, pano_groups
+from histscene.build.rigs import (
+    cam_from_enu_heading,
+    duplicate_primary,
+    heading_in_range,
+    heading_of,
+    heading_ranges,
+    pano_groups,
+)
 from histscene.config import ReconstructConfig
 from histscene.geometry import geodetic_to_enu, umeyama
 
@@ -139,6 +148,113 @@ def _mapper_options(cfg: ReconstructConfig, reproj_px: float) -> pycolmap.Increm
     opts.num_threads = cfg.num_threads
     opts.random_seed = cfg.seed
     return opts
+
+
+def rotation_at_centre(
+    bearings: np.ndarray,
+    directions: np.ndarray,
+    *,
+    max_angle_rad: float,
+    iterations: int,
+    rng: np.random.Generator,
+    allowed=None,
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """The rotation ``R`` (cam_from_world) with ``bearings ≈ R @ directions`` when the camera centre is known.
+
+    ``bearings`` (N, 3): unit rays of the image points in the camera (OpenCV axes); ``directions`` (N, 3):
+    unit vectors from the known centre to their 3D points (world). Two-point RANSAC (a rotation is fixed by
+    two non-parallel direction pairs) with inliers within ``max_angle_rad``, then the least-squares rotation
+    of all inliers (Kabsch), and its inliers again. Three unknowns instead of PnP's six: a frame cut from a
+    panorama whose centre is known needs far fewer correct matches. ``allowed`` (R -> bool, optional) drops
+    hypotheses and results outside a prior (a heading range). Returns (R or None, inlier mask (N,)).
+    """
+    n = len(bearings)
+    best = np.zeros(n, bool)
+    if n < 2:
+        return None, best
+
+    def kabsch(b: np.ndarray, d: np.ndarray) -> np.ndarray:
+        u, _, vt = np.linalg.svd(b.T @ d)
+        fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+        return u @ fix @ vt
+
+    cos_max = np.cos(max_angle_rad)
+    for _ in range(iterations):
+        i, j = rng.choice(n, 2, replace=False)
+        if abs(float(directions[i] @ directions[j])) > 0.9999:
+            continue
+        r = kabsch(bearings[[i, j]], directions[[i, j]])
+        if allowed is not None and not allowed(r):
+            continue
+        inl = np.einsum("ij,ij->i", bearings, directions @ r.T) >= cos_max
+        if inl.sum() > best.sum():
+            best = inl
+    if best.sum() < 2:
+        return None, best
+    r = kabsch(bearings[best], directions[best])
+    if allowed is not None and not allowed(r):
+        return None, np.zeros(n, bool)
+    inl = np.einsum("ij,ij->i", bearings, directions @ r.T) >= cos_max
+    return r, inl
+
+
+def _register_at_centre(
+    recon: pycolmap.Reconstruction,
+    graph: pycolmap.CorrespondenceGraph,
+    image_id: int,
+    centre: np.ndarray,
+    cfg: ReconstructConfig,
+    rng: np.random.Generator,
+    heading_range: tuple[float, float] | None = None,
+) -> int:
+    """Register an image at a known centre from its 2D-3D correspondences (``rotation_at_centre``).
+
+    The correspondences are the image's matches to observations of triangulated points in registered images
+    (one per image point). Accepted with ≥ ``known_pose_pnp_min_inliers`` inliers within 4 px; sets the
+    frame's pose and registers it. With a ``heading_range`` from the source, rotations whose heading lies
+    outside it (± ``known_pose_heading_margin_deg``) are refused. Returns the number of inliers (0: not
+    registered).
+    """
+    image = recon.images[image_id]
+    camera = recon.cameras[image.camera_id]
+    if len(_image_ids(recon.frames[image.frame_id])) != 1:  # a rig frame: its sensors move together (PnP)
+        return 0
+    xy, xyz = [], []
+    for idx, p2d in enumerate(image.points2D):
+        for corr in graph.extract_correspondences(image_id, idx):
+            other = recon.images[corr.image_id] if recon.exists_image(corr.image_id) else None
+            if other is None or not other.has_pose:
+                continue
+            point_id = other.points2D[corr.point2D_idx].point3D_id
+            if recon.exists_point3D(point_id):
+                xy.append(p2d.xy)
+                xyz.append(recon.points3D[point_id].xyz)
+                break
+    if len(xy) < cfg.known_pose_pnp_min_inliers:
+        return 0
+    rays = np.asarray(camera.cam_from_img(np.asarray(xy, float)), float)
+    bearings = np.c_[rays, np.ones(len(rays))]
+    bearings /= np.linalg.norm(bearings, axis=1, keepdims=True)
+    dirs = np.asarray(xyz, float) - centre
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+
+    def allowed(r: np.ndarray) -> bool:
+        return heading_in_range(heading_of(r), heading_range, cfg.known_pose_heading_margin_deg)
+
+    r, inl = rotation_at_centre(
+        bearings,
+        dirs,
+        max_angle_rad=4.0 / camera.mean_focal_length(),
+        iterations=300,
+        rng=rng,
+        allowed=None if heading_range is None else allowed,
+    )
+    if r is None or int(inl.sum()) < cfg.known_pose_pnp_min_inliers:
+        return 0
+    frame = recon.frames[image.frame_id]
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ np.asarray(centre, float))
+    recon.register_frame(image.frame_id)
+    return int(inl.sum())
 
 
 def _image_ids(frame: pycolmap.Frame) -> list[int]:
@@ -456,33 +572,49 @@ def _map_known_poses(
     gps_by_image = _gps_by_image(recon, manifest, origin, cfg.known_pose_height_m) if cfg.known_pose_gps_prior else None
     _refine(mapper, recon, cfg, rounds, "known poses", gps_by_image)
 
-    # frames without a heading (or without GPS): PnP against the triangulated points
-    # frames without a heading (or without GPS): PnP against the triangulated points; a frame shares its
-    # panorama's centre, so a PnP pose farther than known_pose_pnp_max_offset_m from it is wrong
+    # frames without a heading (or without GPS). A frame shares its panorama's centre, so where that centre
+    # is known (known_pose_centre_rotation) only its rotation is solved ("rotation_at_centre"); else PnP
+    # against the triangulated points, refused farther than known_pose_pnp_max_offset_m from the centre
     opts = _mapper_options(cfg, 4.0)
     tri = _tri_options(2.0, 4.0, cfg.seed)
     group_centre = _group_centres(recon, manifest, gps)
     groups = pano_groups(manifest)
-    n_pnp = n_pnp_refused = 0
+    graph = cache.correspondence_graph
+    rng = np.random.default_rng(cfg.seed)
+    ranges = heading_ranges(manifest)
+    n_pnp = n_pnp_refused = n_rot = n_off_range = 0
     refused: set[int] = set()
     for _ in range(3):
         added = 0
         for image_id in mapper.find_next_images(opts, False):
             if recon.images[image_id].has_pose or image_id in refused:
                 continue
-            if not mapper.register_next_image(opts, image_id):
-                continue
             image = recon.images[image_id]
             centre = group_centre.get(groups.get(image.name, ""))
+            heading_range = ranges.get(image.name)
+            if cfg.known_pose_centre_rotation and centre is not None:
+                if _register_at_centre(recon, graph, image_id, centre, cfg, rng, heading_range):
+                    mapper.triangulate_image(tri, image_id)
+                    added += 1
+                    n_rot += 1
+                    continue
+                if len(_image_ids(recon.frames[image.frame_id])) == 1:
+                    continue  # too few correspondences even for its rotation: PnP would not do better
+            if not mapper.register_next_image(opts, image_id):
+                continue
             offset = np.inf if centre is None else float(np.linalg.norm(image.projection_center() - centre))
-            if offset > cfg.known_pose_pnp_max_offset_m:
+            off_range = heading_range is not None and not heading_in_range(
+                heading_of(image.cam_from_world().rotation.matrix()), heading_range, cfg.known_pose_heading_margin_deg
+            )
+            if offset > cfg.known_pose_pnp_max_offset_m or off_range:
                 _drop_frame(recon, image.frame_id)
                 refused.add(image_id)
-                n_pnp_refused += 1
+                n_pnp_refused += offset > cfg.known_pose_pnp_max_offset_m
+                n_off_range += off_range
                 continue
             mapper.triangulate_image(tri, image_id)
             added += 1
-        n_pnp += added
+            n_pnp += 1
         if not added:
             break
     # final rounds at COLMAP's tolerances: BA moves the poses a little more, retriangulation adds tracks
@@ -516,6 +648,8 @@ def _map_known_poses(
         "rig_frames_from_gps": len(gps),
         "initial_points3D": n_initial_points,
         "frames_registered_by_pnp": n_pnp,
+        "frames_registered_at_panorama_centre": n_rot,
+        "pnp_refused_off_heading_range": n_off_range,
         "pnp_refused_off_panorama_centre": n_pnp_refused,
         "duplicates_given_primary_pose": n_dup,
         "frames_dropped_unsupported": n_unsupported,

@@ -48,6 +48,35 @@ def pano_groups(manifest: pd.DataFrame) -> dict[str, str]:
     return groups
 
 
+def heading_ranges(manifest: pd.DataFrame) -> dict[str, tuple[float, float]]:
+    """Image path -> (lo, hi) degrees clockwise from north, for frames the source gives a heading *range*
+    (``extra.heading_range_deg``, e.g. a GPS CSV's ``225:270``); the range may wrap through north."""
+    out = {}
+    for row in manifest.itertuples():
+        raw = getattr(row, "extra", None)
+        try:
+            extra = json.loads(raw) if isinstance(raw, str) and raw else {}
+        except json.JSONDecodeError:
+            extra = {}
+        rng = extra.get("heading_range_deg") if isinstance(extra, dict) else None
+        if isinstance(rng, list) and len(rng) == 2:
+            out[row.path] = (float(rng[0]), float(rng[1]))
+    return out
+
+
+def heading_of(cam_from_world_rotation: np.ndarray) -> float:
+    """Heading (degrees clockwise from north, [0, 360)) of a camera's optical axis in the ENU frame."""
+    axis = np.asarray(cam_from_world_rotation, float).T @ np.array([0.0, 0.0, 1.0])
+    return float(np.degrees(np.arctan2(axis[0], axis[1])) % 360)
+
+
+def heading_in_range(heading: float, rng: tuple[float, float], margin_deg: float) -> bool:
+    """Whether ``heading`` lies in the (possibly wrapping) range ``rng`` grown by ``margin_deg`` each side."""
+    lo, hi = rng
+    width = (hi - lo) % 360
+    return (heading - lo + margin_deg) % 360 <= width + 2 * margin_deg
+
+
 def duplicate_primary(manifest: pd.DataFrame) -> dict[str, str]:
     """Duplicate image path -> its primary (the first path, in sorted order, with the same ``sha256``)."""
     out: dict[str, str] = {}

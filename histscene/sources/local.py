@@ -60,6 +60,17 @@ def list_images(folder: Path, role: str) -> list[Path]:
     return files
 
 
+def _heading_range(value) -> list[float] | None:
+    """``"225:270"`` -> [225.0, 270.0] (degrees clockwise from north, wrapping allowed); else None."""
+    if not isinstance(value, str) or value.count(":") != 1:
+        return None
+    try:
+        lo, hi = (float(x) % 360 for x in value.split(":"))
+    except ValueError:
+        return None
+    return [lo, hi]
+
+
 def read_gps(path: Path) -> pd.DataFrame:
     """The GPS CSV with canonical column names (image, lat, lon[, alt, compass_deg])."""
     if not path.exists():
@@ -78,6 +89,8 @@ def read_gps(path: Path) -> pd.DataFrame:
         if need not in out:
             raise ValueError(f"GPS file {path}: no {need!r} column (accepted names: {', '.join(_ALIASES[need])})")
     out["image"] = out["image"].astype(str).map(lambda s: Path(s).name)
+    if "compass_deg" in out:  # "225:270": a frame cut somewhere in that heading range (no single heading)
+        out["heading_range"] = out["compass_deg"].map(_heading_range)
     for col in ("lat", "lon", "alt", "compass_deg"):
         if col in out:
             out[col] = pd.to_numeric(out[col], errors="coerce")
@@ -141,13 +154,16 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
                     gps[col].get(sid) if role == "contemporary" else None
                     for sid, role in zip(frame["source_id"], frame["role"], strict=True)
                 ]
-        if "pano_id" in gps:
-            frame["extra"] = [
-                json.dumps({"pano_id": str(gps["pano_id"].get(sid))})
-                if role == "contemporary" and pd.notna(gps["pano_id"].get(sid))
-                else None
-                for sid, role in zip(frame["source_id"], frame["role"], strict=True)
-            ]
+        if "pano_id" in gps or "heading_range" in gps:
+            extras = []
+            for sid, role in zip(frame["source_id"], frame["role"], strict=True):
+                extra = {}
+                if role == "contemporary" and "pano_id" in gps and pd.notna(gps["pano_id"].get(sid)):
+                    extra["pano_id"] = str(gps["pano_id"].get(sid))
+                if role == "contemporary" and "heading_range" in gps and gps["heading_range"].get(sid) is not None:
+                    extra["heading_range_deg"] = gps["heading_range"].get(sid)
+                extras.append(json.dumps(extra) if extra else None)
+            frame["extra"] = extras
         missing = contemporary["source_id"][~contemporary["source_id"].isin(gps.index)]
         if len(missing):
             log.warning(f"GPS file {opts.gps}: no position for {len(missing)} contemporary image(s)")
