@@ -226,7 +226,9 @@ PRESETS: dict[str, TensorfConfig] = {
         colour_gain=True,  # runs 8 / 10: +0.3 dB held-out, +0.7 dB gain-fitted, cache 84 % vs 77 %
         distortion_weight=0.01,  # mip-NeRF 360's weight; run 13 vs 12: depth error 1.31 -> 0.96 m
         steps=1500,
-        batch_rays=512,  # measured ~2 s/step at 1024 rays x 128 samples on 2 shared cores: halved
+        # run 18 vs 17 (docs/NEURAL.md): 1024 rays per step instead of 512, +0.3 dB held-out, normals 31 -> 24 deg,
+        # depth error 0.89 -> 0.56 m, 3.0 -> 5.5 training minutes (the 10-minute budget allows it)
+        batch_rays=1024,
         # the synthetic scene grew sky-coloured floaters in the empty top of the box without these (measured)
         init_alpha=0.003,  # a thinner start leaves the sky to the env map from step 0 (measured)
         alpha_l1_weight=1e-3,
