@@ -32,9 +32,9 @@ class RayCacheConfig:
     # "view": the first surface seen from a training camera towards the walked point, normal oriented to that
     # camera (walked points inside solids had inward normals: measured 80 deg median error); "normal": along n
     snap_mode: str = "view"
-    normal_offset_voxels: float = (
-        2.0  # "view" mode: normals this far in front of the surface (measured: 36 deg vs 50 at 0)
-    )
+    # "view" mode: normals this far in front of the surface. Measured on four demo checkpoints (docs/NEURAL.md):
+    # 1.5 voxels beat 2 on each (run 19: 20.3 vs 24.0 deg; 1: 21.2, 3: 44.8); the synthetic scene: 36 deg vs 50 at 0
+    normal_offset_voxels: float = 1.5
     # "view" snap: the camera of each point is drawn among those that see it within this angle of their
     # optical axis (~the image half-diagonal of a phone); None: among all cameras, the earlier behaviour (a
     # camera that never looked there sees floaters the training never had to clear)
