@@ -207,7 +207,7 @@ def _register_at_centre(
     rng: np.random.Generator,
     heading_range: tuple[float, float] | None = None,
 ) -> int:
-    """Register an image at a known centre from its 2D-3D correspondences (``rotation_at_centre``).
+    """Register an image alone in its frame at a known centre from its 2D-3D correspondences.
 
     The correspondences are the image's matches to observations of triangulated points in registered images
     (one per image point). Accepted with ≥ ``known_pose_pnp_min_inliers`` inliers within 4 px; sets the
@@ -217,8 +217,6 @@ def _register_at_centre(
     """
     image = recon.images[image_id]
     camera = recon.cameras[image.camera_id]
-    if len(_image_ids(recon.frames[image.frame_id])) != 1:  # a rig frame: its sensors move together (PnP)
-        return 0
     xy, xyz = [], []
     for idx, p2d in enumerate(image.points2D):
         for corr in graph.extract_correspondences(image_id, idx):
@@ -592,14 +590,13 @@ def _map_known_poses(
             image = recon.images[image_id]
             centre = group_centre.get(groups.get(image.name, ""))
             heading_range = ranges.get(image.name)
-            if cfg.known_pose_centre_rotation and centre is not None:
+            alone = len(_image_ids(recon.frames[image.frame_id])) == 1  # rig frames' sensors move together: PnP
+            if cfg.known_pose_centre_rotation and centre is not None and alone:
                 if _register_at_centre(recon, graph, image_id, centre, cfg, rng, heading_range):
                     mapper.triangulate_image(tri, image_id)
                     added += 1
                     n_rot += 1
-                    continue
-                if len(_image_ids(recon.frames[image.frame_id])) == 1:
-                    continue  # too few correspondences even for its rotation: PnP would not do better
+                continue  # too few correspondences even for its rotation: PnP (6 unknowns) would not do better
             if not mapper.register_next_image(opts, image_id):
                 continue
             offset = np.inf if centre is None else float(np.linalg.norm(image.projection_center() - centre))
@@ -609,8 +606,8 @@ def _map_known_poses(
             if offset > cfg.known_pose_pnp_max_offset_m or off_range:
                 _drop_frame(recon, image.frame_id)
                 refused.add(image_id)
-                n_pnp_refused += offset > cfg.known_pose_pnp_max_offset_m
-                n_off_range += off_range
+                n_pnp_refused += int(offset > cfg.known_pose_pnp_max_offset_m)
+                n_off_range += int(off_range)
                 continue
             mapper.triangulate_image(tri, image_id)
             added += 1

@@ -336,7 +336,8 @@ class TensoRF(nn.Module):
 
     def inner_to_enu(self, xn: torch.Tensor) -> torch.Tensor:
         """Grid coordinates (N, 3) of points inside the box -> ENU metres (N, 3) (inverse of ``normalise``)."""
-        return self.box_min + (xn * self.span + 1) / 2 * self.size_m
+        lo, size = self.box_min.to(xn.device), self.size_m.to(xn.device)
+        return lo + (xn * self.span + 1) / 2 * size
 
     def _contracted_samples(self, origins, dirs, n, shift):
         """Sample distances (B, n) metres and per-ray sample length (B,) in inner metres, contracted space.

@@ -92,7 +92,7 @@ def _initial_points(model: TensoRF, n: int, g: torch.Generator) -> torch.Tensor:
             pick = zyx[torch.randint(0, len(zyx), (n,), generator=g)]
             xyz_idx = pick.flip(1) + torch.rand(n, 3, generator=g) - 0.5
             xn = (xyz_idx / (dims - 1) * 2 - 1).clamp(-1 / model.span, 1 / model.span)
-            return lo + (xn * model.span + 1) / 2 * size  # model.inner_to_enu on the CPU
+            return model.inner_to_enu(xn)
     return lo + torch.rand(n, 3, generator=g) * size
 
 
