@@ -322,3 +322,16 @@ def test_distractor_chains_turn_away_step_by_step():
             cos = axis @ to_monument / np.linalg.norm(axis) / np.linalg.norm(to_monument)
             away.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
         assert away[0] < away[1] < away[2] and away[0] > 25
+
+
+def test_images_rendered_in_worker_processes_are_byte_identical():
+    from histscene.demo.generate import render_shots
+
+    scene = build_scene(0)
+    preset = get_preset("tiny")
+    shots = plan_shots(scene, preset, 0, roles=("contemporary", "historic"))
+    pick = shots[:2] + shots[-2:]  # both roles
+    serial = list(render_shots(scene, pick, preset, 0, workers=1))
+    parallel = list(render_shots(scene, pick, preset, 0, workers=2))
+    assert [s[0] for s in serial] == [p[0] for p in parallel]  # JPEG bytes, in order
+    assert all(np.array_equal(s[1], p[1]) and s[2:] == p[2:] for s, p in zip(serial, parallel, strict=True))

@@ -361,6 +361,41 @@ def make_image(scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int):
     return _MAKERS[shot.role](scene, shot, preset, seed)
 
 
+def _encoded(scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int) -> tuple[bytes, np.ndarray, float, tuple]:
+    """(JPEG bytes, K of the stored image, landmark fraction, (height, width)) of one shot."""
+    img, k, mask = make_image(scene, shot, preset, seed)
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, preset.jpeg_quality])
+    if not ok:
+        raise RuntimeError(f"demo: JPEG encoding of {shot.image_id} failed")
+    return buf.tobytes(), k, float(mask.mean()), img.shape[:2]
+
+
+_WORKER_SCENE: dict[int, DemoScene] = {}  # per worker process: the scene of its seed, built once
+
+
+def _encoded_in_worker(shot: Shot, preset: DemoPreset, seed: int):
+    if seed not in _WORKER_SCENE:
+        _WORKER_SCENE[seed] = build_scene(seed)
+    return _encoded(_WORKER_SCENE[seed], shot, preset, seed)
+
+
+def render_shots(scene: DemoScene, shots: list[Shot], preset: DemoPreset, seed: int, *, workers: int = 1):
+    """``_encoded`` of every shot, in order, in ``workers`` processes (each builds the scene from the seed).
+
+    Every shot draws from its own seeded generator, so the bytes do not depend on the worker count.
+    """
+    if workers <= 1 or len(shots) < 2:
+        yield from (_encoded(scene, shot, preset, seed) for shot in shots)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = multiprocessing.get_context("spawn")  # the caller may hold OpenMP / pycolmap threads
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        n = len(shots)
+        yield from pool.map(_encoded_in_worker, shots, [preset] * n, [seed] * n, chunksize=4)
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -410,25 +445,32 @@ def generate(
     truth_rows, manifest_rows = [], []
     gps_rng = np.random.default_rng([seed, 5])
     date_rng = np.random.default_rng([seed, 6])
+
+    def path_of(shot: Shot) -> Path:
+        return layout.images_dir(shot.role) / f"{shot.image_id}.jpg"
+
+    def reusable(shot: Shot) -> bool:
+        prev = previous.get(shot.image_id)
+        return prev is not None and path_of(shot).exists() and _sha256(path_of(shot)) == prev["sha256"]
+
+    todo = [shot for shot in shots if not reusable(shot)]
+    # the default demo renders ~140 images (~12 s on one core); the tiny one is not worth starting processes
+    workers = min(os.cpu_count() or 1, 4) if len(todo) >= 40 else 1
+    rendered = render_shots(scene, todo, preset, seed, workers=workers)
+    fresh = {shot.image_id for shot in todo}
     for shot in tqdm(shots, desc="demo images", unit="img", disable=None):
-        path = layout.images_dir(shot.role) / f"{shot.image_id}.jpg"
+        path = path_of(shot)
         gps_noise = gps_rng.normal(0, [preset.gps_sigma_h_m, preset.gps_sigma_h_m, preset.gps_sigma_v_m])
         focal_noise = gps_rng.normal(0, preset.focal_error)
         date, year = _date(date_rng, shot.role, preset)
-        prev = previous.get(shot.image_id)
-        if prev is not None and path.exists() and _sha256(path) == prev["sha256"]:
-            row = prev
+        if shot.image_id not in fresh:
+            row = previous[shot.image_id]
         else:
-            img, k, mask = make_image(scene, shot, preset, seed)
-            ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, preset.jpeg_quality])
-            if not ok:
-                raise RuntimeError(f"demo: JPEG encoding of {shot.image_id} failed")
-            data = buf.tobytes()
+            data, k, frac, (height, width) = next(rendered)
             with atomic_path(path) as tmp:
                 tmp.write_bytes(data)
                 os.chmod(tmp, 0o644)  # temporary files are created private; images are for everyone
             q, tv = shot.pose.qvec_wxyz, shot.pose.translation
-            frac = float(mask.mean())
             row = dict(
                 image_id=shot.image_id,
                 role=shot.role,
@@ -439,8 +481,8 @@ def generate(
                 tx=tv[0],
                 ty=tv[1],
                 tz=tv[2],
-                width=img.shape[1],
-                height=img.shape[0],
+                width=width,
+                height=height,
                 fx=k[0, 0],
                 fy=k[1, 1],
                 cx=k[0, 2],
