@@ -75,12 +75,8 @@ class ReconstructConfig:
     known_pose_min_matches: int = 12  # known poses: verified inliers for a pair to count (rig preset's value)
     known_pose_pnp_min_inliers: int = 15  # known poses: PnP inliers for a frame without heading (rig preset)
     known_pose_pnp_max_offset_m: float = 3.0  # a PnP-registered frame must lie this close to its panorama
-    # known poses: a frame without heading in a panorama whose centre is known is registered at that centre,
-    # solving its rotation only (3 unknowns; it needs known_pose_pnp_min_inliers inliers within 4 px)
-    known_pose_centre_rotation: bool = True
-    # known poses: a frame the source gives a heading range ("225:270") must face within it, this many degrees
-    # of margin either side (on montbenon-dev every such frame PnP had placed faced outside its range)
-    known_pose_heading_margin_deg: float = 10.0
+    known_pose_centre_rotation: bool = True  # known poses: a heading-less frame at its panorama's centre: rotation only
+    known_pose_heading_margin_deg: float = 10.0  # known poses: a frame with a heading range must face within it ± this
     known_pose_min_frame_points: int = 15  # known poses: a rig frame needs this many observations to stay
     known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
     known_pose_gps_prior: bool = True  # known poses: GPS position priors (prior_sigma_m, _up_m) fix the BA gauge
