@@ -30,18 +30,26 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def truth_geometry(scene: str, layout: SceneLayout):
-    """(distance(points), normal(points), extent_m) of the scene's exact surfaces."""
+    """(distance(points), normal(points), extent_m, near_edge(points) or None) of the scene's exact surfaces.
+
+    ``near_edge`` (demo only): whether another face of a different orientation lies within 0.15 m of the
+    nearest one (``demo.scene.near_an_edge``)."""
     if scene == "synthetic":
         from histscene.neural import synthetic
 
         ext = float((synthetic.BOXES[1:, 1] - synthetic.BOXES[1:, 0]).max())
-        return synthetic.surface_distance, synthetic.surface_normal, ext
-    from histscene.demo.scene import load_scene, point_surface_distance, surface_normal_at
+        return synthetic.surface_distance, synthetic.surface_normal, ext, None
+    from histscene.demo.scene import load_scene, near_an_edge, point_surface_distance, surface_normal_at
 
     demo = load_scene(layout.truth_scene)
     corners = np.array([c for p in demo.primitives if p.landmark and p.shape == "box" for c in (p.lo, p.hi)])
     ext = float((corners.max(0) - corners.min(0)).max()) if len(corners) else None  # the monument's extent
-    return (lambda p: point_surface_distance(demo, p)), (lambda p: surface_normal_at(demo, p)), ext
+    return (
+        (lambda p: point_surface_distance(demo, p)),
+        (lambda p: surface_normal_at(demo, p)),
+        ext,
+        (lambda p: near_an_edge(demo, p, margin_m=0.15)),
+    )
 
 
 def true_depth_fn(scene: str, layout: SceneLayout):
@@ -200,13 +208,7 @@ def main() -> None:
         renderer.render(pose, K, 256, 256)
         times.append(time.perf_counter() - t)
 
-    dist_fn, normal_fn, scene_extent = truth_geometry(args.scene, layout)
-    edge_fn = None
-    if args.scene.startswith("demo"):
-        from histscene.demo.scene import load_scene, near_an_edge
-
-        demo = load_scene(layout.truth_scene)
-        edge_fn = lambda p: near_an_edge(demo, p, margin_m=0.15)  # noqa: E731
+    dist_fn, normal_fn, scene_extent, edge_fn = truth_geometry(args.scene, layout)
     cache = load_ray_cache(layout)
     if scene_extent is None:
         scene_extent = float((box_max - box_min).max())

@@ -24,6 +24,16 @@ import numpy as np
 import pandas as pd
 
 
+def _extra(row) -> dict:
+    """A manifest row's ``extra`` JSON object ({} when absent or malformed)."""
+    raw = getattr(row, "extra", None)
+    try:
+        extra = json.loads(raw) if isinstance(raw, str) and raw else {}
+    except json.JSONDecodeError:
+        return {}
+    return extra if isinstance(extra, dict) else {}
+
+
 def pano_groups(manifest: pd.DataFrame) -> dict[str, str]:
     """Image path -> panorama group key (``pano:<id>`` from ``extra.pano_id``, else ``gps:<lat>,<lon>``).
 
@@ -31,14 +41,7 @@ def pano_groups(manifest: pd.DataFrame) -> dict[str, str]:
     """
     groups: dict[str, str] = {}
     for row in manifest.itertuples():
-        extra = {}
-        raw = getattr(row, "extra", None)
-        if isinstance(raw, str) and raw:
-            try:
-                extra = json.loads(raw)
-            except json.JSONDecodeError:
-                extra = {}
-        pano = extra.get("pano_id") if isinstance(extra, dict) else None
+        pano = _extra(row).get("pano_id")
         if pano:
             groups[row.path] = f"pano:{pano}"
         elif np.isfinite(row.lat) and np.isfinite(row.lon):
@@ -53,12 +56,7 @@ def heading_ranges(manifest: pd.DataFrame) -> dict[str, tuple[float, float]]:
     (``extra.heading_range_deg``, e.g. a GPS CSV's ``225:270``); the range may wrap through north."""
     out = {}
     for row in manifest.itertuples():
-        raw = getattr(row, "extra", None)
-        try:
-            extra = json.loads(raw) if isinstance(raw, str) and raw else {}
-        except json.JSONDecodeError:
-            extra = {}
-        rng = extra.get("heading_range_deg") if isinstance(extra, dict) else None
+        rng = _extra(row).get("heading_range_deg")
         if isinstance(rng, list) and len(rng) == 2:
             out[row.path] = (float(rng[0]), float(rng[1]))
     return out

@@ -160,8 +160,9 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
                 extra = {}
                 if role == "contemporary" and "pano_id" in gps and pd.notna(gps["pano_id"].get(sid)):
                     extra["pano_id"] = str(gps["pano_id"].get(sid))
-                if role == "contemporary" and "heading_range" in gps and gps["heading_range"].get(sid) is not None:
-                    extra["heading_range_deg"] = gps["heading_range"].get(sid)
+                rng = gps["heading_range"].get(sid) if role == "contemporary" and "heading_range" in gps else None
+                if rng is not None:
+                    extra["heading_range_deg"] = rng
                 extras.append(json.dumps(extra) if extra else None)
             frame["extra"] = extras
         missing = contemporary["source_id"][~contemporary["source_id"].isin(gps.index)]
