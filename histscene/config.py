@@ -84,6 +84,10 @@ class ReconstructConfig:
     known_pose_guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px
     known_pose_guided_ratio: float = 0.8  # guided matching: best vs second-best candidate on the band (Lowe)
     known_pose_guided_max_distance: float = 0.7  # guided matching: cap on unit-descriptor L2 distance (SIFT)
+    # learned features (ALIKED + LightGlue, the build.register.learned_* settings) for the known-pose model
+    features: str = "sift"  # sift | aliked-lightglue (known-pose mapping only; REGISTRATION.md §1.2)
+    learned_pair_max_distance_m: float = 40.0  # learned matching: frames of panoramas this close whose views overlap
+    learned_min_pair_inliers: int = 15  # learned matching: a pair is kept with this many fundamental-matrix inliers
 
 
 @dataclass(kw_only=True)
@@ -134,6 +138,17 @@ class RegisterConfig:
     min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
     feature_workers: int = 2  # processes extracting historic SIFT ahead of matching (1: none; SIFT holds the GIL)
+    features: str = "sift"  # sift | aliked-lightglue (learned; needs two checkpoint files: REGISTRATION.md §2.1)
+    learned_weights_dir: str = ""  # folder of the two checkpoints; empty: $HISTSCENE_LIGHTGLUE_WEIGHTS, else torch hub
+    learned_device: str = "auto"  # auto (CUDA when available) | cpu | cuda
+    learned_max_keypoints: int = 2048  # ALIKED keypoints per image
+    learned_max_side: int = 1024  # px: images downscaled to this long side for ALIKED
+    learned_top_k: int = 10  # contemporary frames matched by LightGlue per photo (most mutual nearest neighbours)
+    learned_min_pair_inliers: int = 25  # a frame counts with this many fundamental-matrix inliers
+    learned_min_angle_deg: float = 1.5  # triangulation: smallest angle between the two widest rays
+    learned_covisible_after: int = 3  # triangulation: after this many verified frames (or the retrieved ones) ...
+    learned_covisible_frames: int = 3  # ... also match each one's best covisible model frames at other positions
+    learned_max_rmse_px: float = 4.0  # acceptance rule with learned features (keypoints + triangulated points)
 
 
 @dataclass(kw_only=True)

@@ -124,6 +124,16 @@ class SceneLayout:
         return self.sfm_dir / "model"
 
     @property
+    def learned_database(self) -> Path:
+        """COLMAP database of the contemporary frames' learned features and matches (reconstruct features)."""
+        return self.sfm_dir / "learned.db"
+
+    @property
+    def learned_features(self) -> Path:
+        """Cached ALIKED features of the contemporary frames, one .npz per image (reconstruct / register)."""
+        return self.sfm_dir / "learned_features"
+
+    @property
     def reconstruct_report(self) -> Path:
         return self.sfm_dir / "reconstruct.json"
 

@@ -193,3 +193,84 @@ def test_a_rotation_outside_the_prior_is_not_returned():
     assert r is not None and inl.all()
     r, inl = rotation_at_centre(bearings, dirs, max_angle_rad=0.01, iterations=100, rng=rng, allowed=facing(225, 270))
     assert r is None or inl.sum() < 3  # only chance hypotheses remain: no supported pose
+
+
+def test_a_learned_features_database_maps_like_the_sift_one(panorama_scene, tmp_path):
+    """learned.learned_database rewrites a database's features and matches; the known-pose mapper runs on it.
+
+    The SIFT keypoints and verified matches of the fixture's own database are written back through the writer
+    (as learned features would be): the mapping from the rewritten database must hold the frames as before.
+    """
+    from histscene.build import learned
+    from histscene.build.known_poses import reconstruct_known_poses
+
+    cfg, layout, _ = panorama_scene
+    if not layout.database.exists():
+        reconstruct.run(scene=cfg, layout=layout)
+    db = pycolmap.Database.open(layout.database)
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        rng = np.random.default_rng(0)
+        feats = {}
+        for image_id, name in names.items():
+            kp = np.asarray(db.read_keypoints(image_id), float)[:, :2]
+            d = rng.normal(size=(len(kp), 128)).astype(np.float32)
+            feats[name] = learned.Features(kp, d / np.linalg.norm(d, axis=1, keepdims=True), (W, H))
+        pair_ids, geoms = db.read_two_view_geometries()
+        matches = {}
+        for pid, g in zip(pair_ids, geoms, strict=True):
+            i1, i2 = (int(v) for v in pycolmap.pair_id_to_image_pair(pid))
+            if len(g.inlier_matches):
+                matches[(names[i2], names[i1])] = np.asarray(g.inlier_matches)[:, ::-1]  # reversed on purpose
+    finally:
+        db.close()
+    info = learned.learned_database(layout.database, tmp_path / "learned.db", feats, matches)
+    assert info["pairs"] == len(matches)
+    check = pycolmap.Database.open(tmp_path / "learned.db")
+    try:
+        ids = {im.name: im.image_id for im in check.read_all_images()}
+        (a, b), m = next(iter(matches.items()))
+        got = np.asarray(check.read_two_view_geometry(ids[b], ids[a]).inlier_matches)
+        np.testing.assert_array_equal(got, m[:, ::-1])
+        np.testing.assert_allclose(np.asarray(check.read_keypoints(ids[a]))[:, :2], feats[a].kp, atol=1e-4)
+    finally:
+        check.close()
+    manifest = pd.read_parquet(layout.manifest("contemporary"))
+    origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
+    kp_cfg = ReconstructConfig(known_pose_guided_matching=False)
+    recon, _ = reconstruct_known_poses(tmp_path / "learned.db", manifest, origin, kp_cfg)
+    assert recon.num_reg_images() >= 20 and recon.num_points3D() > 100
+
+
+def test_overlap_pairs_keep_facing_views_of_nearby_panoramas():
+    from histscene.build import learned
+
+    # A at the origin looks north; B 20 m north looks south (back at A's view); C 20 m south looks south
+    rows = [
+        ("a.jpg", "A", 0.0, None),
+        ("b.jpg", "B", 180.0, None),
+        ("c.jpg", "C", 180.0, None),
+        ("d.jpg", "B", np.nan, [300.0, 30.0]),  # a heading range through north, away from A
+    ]
+    manifest = pd.DataFrame(
+        {
+            "path": [r[0] for r in rows],
+            "extra": [
+                __import__("json").dumps({"pano_id": r[1], **({"heading_range_deg": r[3]} if r[3] else {})})
+                for r in rows
+            ],
+            "lat": 46.5,
+            "lon": 6.6,
+            "compass_deg": [r[2] for r in rows],
+            "width": 640,
+            "height": 480,
+            "focal_px": 500.0,
+            "sha256": [r[0] for r in rows],
+        }
+    )
+    centres = {"pano:A": np.array([0.0, 0, 1.6]), "pano:B": np.array([0.0, 20, 1.6]), "pano:C": np.array([0, -20, 1.6])}
+    pairs = set(learned.overlap_pairs(manifest, centres, max_distance_m=30.0))
+    assert ("a.jpg", "b.jpg") in pairs  # they look at the same 20 m between them
+    assert ("a.jpg", "c.jpg") not in pairs  # C looks away from everything A sees
+    assert not any("c.jpg" in p and "b.jpg" in p for p in pairs)  # 40 m apart
+    assert ("a.jpg", "d.jpg") in pairs  # D (range 300-30) looks north, beyond B: A sees that too

@@ -14,6 +14,7 @@ position priors of the incremental mapper: ``use_prior_position``).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import tempfile
@@ -433,7 +434,25 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             log.info(f"reconstruct: panoramas as camera rigs: {rigs}")
 
         t0 = time.perf_counter()
-        models, preset, known = MAPPERS[mapper](tmp_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp))
+        map_db, learned_info = tmp_db, None
+        if cfg.features not in ("sift", "aliked-lightglue"):
+            raise ValueError(f"build.reconstruct.features {cfg.features!r} must be sift or aliked-lightglue")
+        if cfg.features == "aliked-lightglue" and mapper != "known_poses":
+            log.warning(
+                "reconstruct: learned contemporary matching needs the known-pose mapper (frames with GPS and "
+                f"heading); this scene maps with {mapper!r} on SIFT, and the register stage triangulates its "
+                "learned matches from the model's poses"
+            )
+            cfg = dataclasses.replace(cfg, features="sift")
+        if cfg.features == "aliked-lightglue":
+            from histscene.build.learned import match_contemporary
+
+            map_db = Path(tmp) / "learned.db"
+            learned_info = match_contemporary(tmp_db, map_db, layout, manifest, origin, cfg, scene.build.register)
+            times["learned_match_s"] = time.perf_counter() - t0
+            cfg = dataclasses.replace(cfg, known_pose_guided_matching=False)  # SIFT descriptors: not in this database
+        t0 = time.perf_counter()
+        models, preset, known = MAPPERS[mapper](map_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp))
         times["map_s"] = time.perf_counter() - t0
         model = largest_model(models)
         if model is None or model.num_reg_images() < 2:
@@ -443,6 +462,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             )
         # publish: database, then the model folder (renamed into place whole)
         shutil.move(tmp_db, layout.database)
+        if learned_info is not None:
+            shutil.move(map_db, layout.learned_database)
         staged = Path(tmp) / "model"
         staged.mkdir()
         model.write_binary(str(staged))
@@ -471,6 +492,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "mapper": mapper,
         "reused_matches": reuse,
         "known_poses": known,
+        "features": cfg.features,
+        "learned_matching": learned_info,
         "seconds": {k: round(v, 2) for k, v in times.items()},
     }
     write_json(layout.reconstruct_report, summary)

@@ -17,12 +17,14 @@ the table ``registration/historic.parquet`` is written at the end.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -781,9 +783,39 @@ def to_row(image_id: str, rec: dict, frame: str) -> dict:
     return row
 
 
+def register_learned(
+    path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float
+) -> dict:
+    """Register one historic photo with learned features (histscene.build.learned); the record as for SIFT."""
+    from histscene.build.images import read_rgb
+    from histscene.build.learned import correspondences
+
+    t0 = time.perf_counter()
+    rgb = read_rgb(path)
+    h, w = rgb.shape[:2]
+    query = matcher.extract(rgb, cfg.learned_max_side)
+    rec: dict = {"width": w, "height": h, "status": "failed", "num_features": len(query.kp)}
+    rec["extract_seconds"] = time.perf_counter() - t0
+    if len(query.kp) == 0:
+        rec["failure_reason"] = "no ALIKED keypoints (blank or featureless image)"
+        return rec
+    q, xyz, stats = correspondences(query, frames, matcher, cfg)
+    rec.update(retrieved_frames=stats["retrieved_frames"], verified_frames=stats["verified_frames"])
+    rec["num_matches"] = stats["verified"]
+    rec["num_lifted"], rec["lifted_by"] = stats["lifted"], stats["lifted_by"]
+    points = SimpleNamespace(xyz=dict(enumerate(xyz)))
+    rule = dataclasses.replace(cfg, max_rmse_px=cfg.learned_max_rmse_px)  # learned keypoints, triangulated points
+    return solve_pose(rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z)
+
+
 def method_description(cfg: RegisterConfig) -> str:
     if cfg.naive:
         return "naive SIFT + PnP"
+    if cfg.features == "aliked-lightglue":
+        return (
+            f"ALIKED + LightGlue with {cfg.learned_top_k} retrieved frames, F-RANSAC, triangulation from the "
+            "frames' poses -> PnP-RANSAC + refinement"
+        )
     match = {
         "global": "one index of all model observations",
         "retrieval": f"retrieval of {cfg.retrieval_top_k} frames, pairwise matching + F-RANSAC",
@@ -842,16 +874,29 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
                 pass  # a damaged partial result is recomputed
         pending.append(row)
     present = [row for row in pending if layout.abs(row.path).exists()]
-    if present:
+    learned = cfg.features == "aliked-lightglue" and not cfg.naive
+    if cfg.features not in ("sift", "aliked-lightglue"):
+        raise ValueError(f"build.register.features {cfg.features!r} must be sift or aliked-lightglue")
+    if present and learned:
+        from histscene.build.learned import ContemporaryFrames, LearnedMatcher, weights_dir
+
+        matcher = LearnedMatcher(cfg)
+        log.info(f"register: ALIKED + LightGlue on {matcher.device} (weights in {weights_dir(cfg)})")
+        recon_report = layout.reconstruct_report
+        learned_model = recon_report.exists() and read_json(recon_report).get("features") == "aliked-lightglue"
+        frames = ContemporaryFrames(model, layout, matcher, learned_model=learned_model)
+    elif present:
         t0 = time.perf_counter()
         index = PointIndex.build(model, layout.database)
         log.info(f"register: index of {len(index.descriptors)} observations built in {time.perf_counter() - t0:.1f} s")
-    with _feature_stream([str(layout.abs(r.path)) for r in present], cfg) as features:
+    with _feature_stream([] if learned else [str(layout.abs(r.path)) for r in present], cfg) as features:
         for row in tqdm(pending, desc="register historic", unit="img", disable=None):
             t0 = time.perf_counter()
             path = layout.abs(row.path)
             if not path.exists():
                 rec = {"status": "failed", "failure_reason": f"image file {path} is missing", "width": 0, "height": 0}
+            elif learned:
+                rec = register_learned(path, frames, matcher, cfg, metric=metric, ground_z=ground_z)
             else:
                 kp, desc, w, h, extract_s = next(features)
                 keep: dict = {}
@@ -905,6 +950,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "frame": frame,
         "pose_convention": POSE_CONVENTION,
         "naive": cfg.naive,
+        "features": "sift" if cfg.naive else cfg.features,
+        "learned_weights": matcher.weights if learned and present else None,
         "through_historic": n_propagated,
         "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,
         "median_pose_inliers_after_guided_matching": (

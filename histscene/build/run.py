@@ -73,11 +73,19 @@ def build_scene(
     historic: Path | None = None,
     gps: Path | None = None,
     naive: bool = False,
+    features: str | None = None,
 ) -> dict:
-    """Build one scene folder under ``root`` and print a summary; returns {stage: summary}."""
+    """Build one scene folder under ``root`` and print a summary; returns {stage: summary}.
+
+    ``features``: local features of the reconstruct (known-pose scenes) and register stages, overriding the
+    config's (``sift`` or ``aliked-lightglue``).
+    """
     cfg = resolve_scene(scene, root=root, contemporary=contemporary, historic=historic, gps=gps)
     if naive:
         cfg.build.register = dataclasses.replace(cfg.build.register, naive=True)
+    if features:
+        cfg.build.register = dataclasses.replace(cfg.build.register, features=features)
+        cfg.build.reconstruct = dataclasses.replace(cfg.build.reconstruct, features=features)
     layout = SceneLayout(resolve_root(root) / cfg.name)
     t0 = time.perf_counter()
     print(f"histscene build {cfg.name} -> {layout.dir}")
