@@ -138,7 +138,7 @@ class RegisterConfig:
     min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
     feature_workers: int = 2  # processes extracting historic SIFT ahead of matching (1: none; SIFT holds the GIL)
-    features: str = "sift"  # sift | aliked-lightglue (learned; needs two checkpoint files: REGISTRATION.md §2.1)
+    features: str = "sift"  # sift | aliked-lightglue | sift+aliked-lightglue (learned where SIFT fails; §2.1)
     learned_weights_dir: str = ""  # folder of the two checkpoints; empty: $HISTSCENE_LIGHTGLUE_WEIGHTS, else torch hub
     learned_device: str = "auto"  # auto (CUDA when available) | cpu | cuda
     learned_max_keypoints: int = 2048  # ALIKED keypoints per image

@@ -116,6 +116,44 @@ def test_interrupted_registration_resumes(tiny, tmp_path, monkeypatch):
     pd.testing.assert_frame_equal(resumed, pd.read_parquet(tiny.registration).drop(columns="seconds"))
 
 
+def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, tmp_path):
+    """The register stage's learned path end to end (features cached, records, report) on the tiny demo.
+
+    The checkpoints are freshly initialised networks written by the test (no published weights offline), so
+    the matches are arbitrary: what is checked is that the stage loads them, says which weights ran, and keeps
+    every pose to the acceptance rule.
+    """
+    import dataclasses
+
+    import torch
+    from kornia.feature import ALIKED, LightGlue
+
+    from histscene.build import learned
+
+    torch.manual_seed(0)
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    torch.save(ALIKED(model_name="aliked-n16").state_dict(), weights / learned.WEIGHT_FILES["extractor"])
+    torch.save(LightGlue(features=None, input_dim=128).state_dict(), weights / learned.WEIGHT_FILES["matcher"])
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    cfg.build.register = dataclasses.replace(
+        cfg.build.register, features="aliked-lightglue", learned_weights_dir=str(weights), learned_max_keypoints=256,
+        learned_max_side=320, learned_top_k=3, learned_device="cpu",
+    )  # fmt: skip
+    summary = register_stage.run(scene=cfg, layout=layout, overwrite=True)
+    assert summary["features"] == "aliked-lightglue" and summary["historic"] == 8
+    assert {w["published"] for w in summary["learned_weights"].values()} == {False}
+    assert len(list(layout.learned_features.glob("*.npz"))) >= 20  # the posed contemporary frames, cached
+    table = pd.read_parquet(layout.registration)
+    for row in table.itertuples():
+        assert json.loads(row.provenance)["method"].startswith("ALIKED + LightGlue")
+        if row.status == "registered":  # whatever arbitrary matches gave, the rule held
+            assert row.num_inliers >= cfg.build.register.min_inliers
+            assert row.reproj_rmse_px <= cfg.build.register.learned_max_rmse_px
+
+
 def _own_folders(tiny, tmp_path, with_gps):
     c, h = tmp_path / "c", tmp_path / "h"
     shutil.copytree(tiny.images_dir("contemporary"), c)

@@ -37,9 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--naive", action="store_true", help="register with the plain pipeline (for comparison)")
     p.add_argument(
-        "--features", choices=["sift", "aliked-lightglue"],
-        help="local features of reconstruct (known-pose scenes) and register; aliked-lightglue needs `histscene "
-        "weights` once (default: the config's, sift)",
+        "--features", choices=["sift", "aliked-lightglue", "sift+aliked-lightglue"],
+        help="local features of reconstruct (known-pose scenes; aliked-lightglue only) and register (sift+...: "
+        "learned for the photos SIFT leaves); the learned ones need `histscene weights` once (default: sift)",
     )  # fmt: skip
     p.set_defaults(func=_build)
 

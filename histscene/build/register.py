@@ -22,6 +22,7 @@ import json
 import logging
 import multiprocessing
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -783,6 +784,10 @@ def to_row(image_id: str, rec: dict, frame: str) -> dict:
     return row
 
 
+# build.register.features: SIFT, learned (ALIKED + LightGlue), or SIFT first and learned for what it leaves
+FEATURES = ("sift", "aliked-lightglue", "sift+aliked-lightglue")
+
+
 def register_learned(
     path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float
 ) -> dict:
@@ -808,10 +813,11 @@ def register_learned(
     return solve_pose(rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z)
 
 
-def method_description(cfg: RegisterConfig) -> str:
+def method_description(cfg: RegisterConfig, features: str | None = None) -> str:
+    """How a record's pose was sought; ``features``: the path that produced it (default: the config's)."""
     if cfg.naive:
         return "naive SIFT + PnP"
-    if cfg.features == "aliked-lightglue":
+    if (features or cfg.features) == "aliked-lightglue":
         return (
             f"ALIKED + LightGlue with {cfg.learned_top_k} retrieved frames, F-RANSAC, triangulation from the "
             "frames' poses -> PnP-RANSAC + refinement"
@@ -874,39 +880,52 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
                 pass  # a damaged partial result is recomputed
         pending.append(row)
     present = [row for row in pending if layout.abs(row.path).exists()]
-    learned = cfg.features == "aliked-lightglue" and not cfg.naive
-    if cfg.features not in ("sift", "aliked-lightglue"):
-        raise ValueError(f"build.register.features {cfg.features!r} must be sift or aliked-lightglue")
+    if cfg.features not in FEATURES:
+        raise ValueError(f"build.register.features {cfg.features!r} must be one of {', '.join(FEATURES)}")
+    recon_report = layout.reconstruct_report
+    learned_model = recon_report.exists() and read_json(recon_report).get("features") == "aliked-lightglue"
+    learned = cfg.features != "sift" and not cfg.naive
+    sift = cfg.features != "aliked-lightglue" and not learned_model  # a learned model has no SIFT tracks
+    if learned_model and not learned:
+        raise ValueError(
+            f"{layout.model_dir}: reconstructed with learned features (build.reconstruct.features), so its tracks "
+            "are not SIFT features: register with build.register.features = 'aliked-lightglue' (not naive)"
+        )
     if present and learned:
         from histscene.build.learned import ContemporaryFrames, LearnedMatcher, weights_dir
 
         matcher = LearnedMatcher(cfg)
         log.info(f"register: ALIKED + LightGlue on {matcher.device} (weights in {weights_dir(cfg)})")
-        recon_report = layout.reconstruct_report
-        learned_model = recon_report.exists() and read_json(recon_report).get("features") == "aliked-lightglue"
         frames = ContemporaryFrames(model, layout, matcher, learned_model=learned_model)
-    elif present:
+    if present and sift:
         t0 = time.perf_counter()
         index = PointIndex.build(model, layout.database)
         log.info(f"register: index of {len(index.descriptors)} observations built in {time.perf_counter() - t0:.1f} s")
-    with _feature_stream([] if learned else [str(layout.abs(r.path)) for r in present], cfg) as features:
+    with _feature_stream([str(layout.abs(r.path)) for r in present] if sift else [], cfg) as features:
         for row in tqdm(pending, desc="register historic", unit="img", disable=None):
             t0 = time.perf_counter()
             path = layout.abs(row.path)
             if not path.exists():
                 rec = {"status": "failed", "failure_reason": f"image file {path} is missing", "width": 0, "height": 0}
-            elif learned:
-                rec = register_learned(path, frames, matcher, cfg, metric=metric, ground_z=ground_z)
             else:
-                kp, desc, w, h, extract_s = next(features)
-                keep: dict = {}
-                rec = register_image(None, index, cfg, metric=metric, ground_z=ground_z, keep=keep,
-                                     features=(kp, desc), size=(w, h))  # fmt: skip
-                rec["extract_seconds"] = extract_s
-                _save_keep(work / f"{row.image_id}.npz", keep)
+                rec = None
+                if sift:
+                    kp, desc, w, h, extract_s = next(features)
+                    keep: dict = {}
+                    rec = register_image(None, index, cfg, metric=metric, ground_z=ground_z, keep=keep,
+                                         features=(kp, desc), size=(w, h))  # fmt: skip
+                    rec["extract_seconds"] = extract_s
+                    rec["features"] = "sift"
+                    _save_keep(work / f"{row.image_id}.npz", keep)
+                if learned and (rec is None or rec["status"] != "registered"):
+                    sift_rec = rec
+                    rec = register_learned(path, frames, matcher, cfg, metric=metric, ground_z=ground_z)
+                    rec["features"] = "aliked-lightglue"
+                    if sift_rec is not None:  # what SIFT found first (sift+aliked-lightglue)
+                        rec["sift_attempt"] = {k: sift_rec.get(k) for k in ("status", "failure_reason", "num_inliers")}
             rec["seconds"] = time.perf_counter() - t0
             rec["provenance"] = {
-                "method": method_description(cfg),
+                "method": method_description(cfg, rec.get("features")),
                 "reached": "direct" if rec["status"] == "registered" else None,
                 "pose_frame": frame,
             }
@@ -917,7 +936,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
                 log.debug(f"register: {row.image_id}: {rec.get('failure_reason')}")
 
     n_propagated = 0
-    if cfg.propagate and not cfg.naive and any(r["status"] != "registered" for r in records.values()):
+    if cfg.propagate and sift and not cfg.naive and any(r["status"] != "registered" for r in records.values()):
         keeps = {i: k for i in records if (k := _load_keep(work / f"{i}.npz")) is not None}
         if index is None:
             index = PointIndex.build(model, layout.database)
@@ -951,6 +970,9 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "pose_convention": POSE_CONVENTION,
         "naive": cfg.naive,
         "features": "sift" if cfg.naive else cfg.features,
+        "registered_by_features": dict(
+            Counter(r.get("features", "sift") for r in records.values() if r["status"] == "registered")
+        ),
         "learned_weights": matcher.weights if learned and present else None,
         "through_historic": n_propagated,
         "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,

@@ -85,7 +85,8 @@ def build_scene(
         cfg.build.register = dataclasses.replace(cfg.build.register, naive=True)
     if features:
         cfg.build.register = dataclasses.replace(cfg.build.register, features=features)
-        cfg.build.reconstruct = dataclasses.replace(cfg.build.reconstruct, features=features)
+        recon = "aliked-lightglue" if features == "aliked-lightglue" else "sift"  # SIFT tracks for sift+learned
+        cfg.build.reconstruct = dataclasses.replace(cfg.build.reconstruct, features=recon)
     layout = SceneLayout(resolve_root(root) / cfg.name)
     t0 = time.perf_counter()
     print(f"histscene build {cfg.name} -> {layout.dir}")
