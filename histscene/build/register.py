@@ -819,8 +819,8 @@ def method_description(cfg: RegisterConfig, features: str | None = None) -> str:
         return "naive SIFT + PnP"
     if (features or cfg.features) == "aliked-lightglue":
         return (
-            f"ALIKED + LightGlue with {cfg.learned_top_k} retrieved frames, F-RANSAC, triangulation from the "
-            "frames' poses -> PnP-RANSAC + refinement"
+            f"ALIKED + LightGlue with {cfg.learned_top_k} retrieved frames, F-RANSAC, 3-D through the model's "
+            "tracks or by triangulation (lifted_by) -> PnP-RANSAC + refinement"
         )
     match = {
         "global": "one index of all model observations",
