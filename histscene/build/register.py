@@ -34,7 +34,7 @@ import pycolmap
 from tqdm import tqdm
 
 from histscene.build.align import read_alignment
-from histscene.build.images import read_grey
+from histscene.build.images import read_grey, read_rgb
 from histscene.build.ingest import read_manifest
 from histscene.build.reconstruct import load_model
 from histscene.build.refine import refine_pose_intrinsics
@@ -792,7 +792,6 @@ def register_learned(
     path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float
 ) -> dict:
     """Register one historic photo with learned features (histscene.build.learned); the record as for SIFT."""
-    from histscene.build.images import read_rgb
     from histscene.build.learned import correspondences
 
     t0 = time.perf_counter()
