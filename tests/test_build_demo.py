@@ -152,6 +152,15 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
         if row.status == "registered":  # whatever arbitrary matches gave, the rule held
             assert row.num_inliers >= cfg.build.register.min_inliers
             assert row.reproj_rmse_px <= cfg.build.register.learned_max_rmse_px
+    # a model whose tracks are learned features of other settings, or SIFT registration on such a model: refused
+    report = json.loads(layout.reconstruct_report.read_text())
+    report.update(features="aliked-lightglue", learned_matching={"features_tag": "aliked-n16/4096/1600"})
+    layout.reconstruct_report.write_text(json.dumps(report))
+    with pytest.raises(ValueError, match="tracks are learned features 'aliked-n16/4096/1600'"):
+        register_stage.run(scene=cfg, layout=layout, overwrite=True)
+    cfg.build.register = dataclasses.replace(cfg.build.register, features="sift")
+    with pytest.raises(ValueError, match="reconstructed with learned features"):
+        register_stage.run(scene=cfg, layout=layout, overwrite=True)
 
 
 def _own_folders(tiny, tmp_path, with_gps):

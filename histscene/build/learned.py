@@ -317,14 +317,18 @@ class ContemporaryFrames:
         return np.c_[pose.rotation, pose.translation], self.model.cameras[image.camera_id]
 
 
+def features_tag(cfg: RegisterConfig) -> str:
+    """What makes two runs' learned features the same: extractor, keypoint budget, image size."""
+    return f"aliked-n16/{cfg.learned_max_keypoints}/{cfg.learned_max_side}"
+
+
 def cached_features(layout: SceneLayout, name: str, matcher: LearnedMatcher) -> Features:
     """ALIKED features of the scene image ``name`` (path relative to the scene folder), cached on disk."""
-    cfg = matcher.cfg
-    tag = f"aliked-n16/{cfg.learned_max_keypoints}/{cfg.learned_max_side}"
+    tag = features_tag(matcher.cfg)
     path = layout.learned_features / f"{Path(name).stem}.npz"
     f = _load_features(path, tag)
     if f is None:
-        f = matcher.extract(read_rgb(layout.abs(name)), cfg.learned_max_side)
+        f = matcher.extract(read_rgb(layout.abs(name)), matcher.cfg.learned_max_side)
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, kp=f.kp, desc=f.desc, size=np.array(f.size), tag=np.array(tag))
@@ -587,6 +591,7 @@ def match_contemporary(
     counts = [len(m) for m in matches.values()]
     return {
         **info,
+        "features_tag": features_tag(register_cfg),
         "candidate_pairs": len(pairs),
         "median_inliers_per_pair": float(np.median(counts)) if counts else 0.0,
         "weights": matcher.weights,

@@ -881,8 +881,18 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     present = [row for row in pending if layout.abs(row.path).exists()]
     if cfg.features not in FEATURES:
         raise ValueError(f"build.register.features {cfg.features!r} must be one of {', '.join(FEATURES)}")
-    recon_report = layout.reconstruct_report
-    learned_model = recon_report.exists() and read_json(recon_report).get("features") == "aliked-lightglue"
+    recon = read_json(layout.reconstruct_report) if layout.reconstruct_report.exists() else {}
+    learned_model = recon.get("features") == "aliked-lightglue"
+    if learned_model and cfg.features != "sift":
+        from histscene.build.learned import features_tag
+
+        built = (recon.get("learned_matching") or {}).get("features_tag")
+        if built != features_tag(cfg):
+            raise ValueError(
+                f"{layout.reconstruct_report}: the model's tracks are learned features {built!r}, but "
+                f"build.register asks for {features_tag(cfg)!r} (learned_max_keypoints / learned_max_side): "
+                "use the reconstruct stage's settings, or rebuild it"
+            )
     learned = cfg.features != "sift" and not cfg.naive
     sift = cfg.features != "aliked-lightglue" and not learned_model  # a learned model has no SIFT tracks
     if learned_model and not learned:
