@@ -142,7 +142,7 @@ class Features:
 class LearnedMatcher:
     """ALIKED-n16 + LightGlue, loaded from checkpoint files (every parameter must be in them)."""
 
-    def __init__(self, cfg: RegisterConfig, device: str | None = None) -> None:
+    def __init__(self, cfg: RegisterConfig) -> None:
         import kornia.feature as KF
         import torch
 
@@ -210,6 +210,15 @@ class LearnedMatcher:
         return out["matches"][0].cpu().numpy().astype(int)
 
 
+def verified_match(matcher, a: Features, b: Features, max_error_px: float) -> tuple[int, np.ndarray]:
+    """``matcher.match(a, b)``: (its match count, the (M, 2) matches that fit one fundamental matrix (MAGSAC))."""
+    m = matcher.match(a, b)
+    if len(m) < 8:
+        return len(m), m[:0]
+    _, inl = cv2.findFundamentalMat(a.kp[m[:, 0]], b.kp[m[:, 1]], cv2.USAC_MAGSAC, max_error_px, 0.999, 10000)
+    return len(m), (m[inl.ravel().astype(bool)] if inl is not None else m[:0])
+
+
 def mutual_neighbours(a: np.ndarray, b: np.ndarray, min_similarity: float = 0.75) -> int:
     """Number of mutual nearest neighbours between two sets of L2-normalised descriptors (retrieval score)."""
     if len(a) == 0 or len(b) == 0:
@@ -266,23 +275,19 @@ class ContemporaryFrames:
     def __init__(
         self, model: pycolmap.Reconstruction, layout: SceneLayout, matcher: LearnedMatcher, *, learned_model: bool
     ) -> None:
+        from histscene.build.rigs import duplicate_primary
+
         self.model = model
         manifest_path = layout.manifest("contemporary")
-        sha = {}
+        dups = {}
         if manifest_path.exists():
-            m = pd.read_parquet(manifest_path, columns=["path", "sha256"])
-            sha = dict(zip(m["path"], m["sha256"], strict=True))
-        seen: set = set()
-        self.ids = []
-        for image_id in sorted(model.images):
-            image = model.images[image_id]
-            if not image.has_pose:
-                continue
-            key = sha.get(image.name)
-            if key is not None and key in seen:
-                continue  # byte-identical frame: its primary carries the matches
-            seen.add(key)
-            self.ids.append(image_id)
+            dups = duplicate_primary(pd.read_parquet(manifest_path, columns=["path", "sha256"]))
+        posed = {im.name for im in model.images.values() if im.has_pose}
+        # a byte-identical frame whose primary is posed adds nothing: the primary carries the matches
+        self.ids = [
+            i for i in sorted(model.images)
+            if model.images[i].name in posed and dups.get(model.images[i].name) not in posed
+        ]  # fmt: skip
         self.features: dict[int, Features] = {}
         # per frame: the point3D id of each learned keypoint (-1: none), when the model's points come from these
         # very features (a model reconstructed with build.reconstruct.features = "aliked-lightglue")
@@ -372,16 +377,10 @@ def correspondences(
             continue
         done.add(image_id)
         f = frames.features[image_id]
-        m = matcher.match(query, f)
-        stats["matches"] += len(m)
+        raw, m = verified_match(matcher, query, f, cfg.verify_max_error_px)
+        stats["matches"] += raw
         if len(m) < cfg.learned_min_pair_inliers:
             continue
-        _, inl = cv2.findFundamentalMat(
-            query.kp[m[:, 0]], f.kp[m[:, 1]], cv2.USAC_MAGSAC, cfg.verify_max_error_px, 0.999, 10000
-        )
-        if inl is None or inl.sum() < cfg.learned_min_pair_inliers:
-            continue
-        m = m[inl.ravel().astype(bool)]
         verified.append(image_id)
         stats["verified_frames"] += 1
         stats["verified"] += len(m)
@@ -576,13 +575,7 @@ def match_contemporary(
         if path.exists():
             m = np.load(path)
         else:
-            m = matcher.match(feats[a], feats[b])
-            if len(m) >= 8:
-                _, inl = cv2.findFundamentalMat(
-                    feats[a].kp[m[:, 0]], feats[b].kp[m[:, 1]], cv2.USAC_MAGSAC, register_cfg.verify_max_error_px,
-                    0.999, 10000,
-                )  # fmt: skip
-                m = m[inl.ravel().astype(bool)] if inl is not None else m[:0]
+            _, m = verified_match(matcher, feats[a], feats[b], register_cfg.verify_max_error_px)
             with atomic_path(path) as tmp, open(tmp, "wb") as fh:
                 np.save(fh, m)
         if len(m) >= cfg.learned_min_pair_inliers:
