@@ -249,6 +249,9 @@ def main() -> None:
         "curve": report["curve"],
         "ray_cache": {
             "num_points": len(cache.points),
+            # points left after replacing those with an ill-defined normal by copies of others
+            "distinct_points": int(len(np.unique(cache.points, axis=0))),
+            "normal_replaced_share": cache.params.get("normal_replaced_share"),
             "scene_extent_m": scene_extent,  # synthetic: largest block side; demo: the monument
             "share_within_2pct_extent": float(np.mean(d <= 0.02 * scene_extent)),
             "box_largest_side_m": float((box_max - box_min).max()),

@@ -396,6 +396,66 @@ def test_normals_point_out_of_an_analytic_solid(normal):
     assert ang.max() < 1.0
 
 
+def _corner_density_model(sharpness: float = 8.0):
+    """A TensoRF on [-1, 1]^3 m, solid where x < 0 and y < 0: sigma = softplus(-k max(x, y)), an edge on the z axis.
+
+    The XY plane factor holds -k max(x, y) at its nodes, the Z line is 1: the faces x = 0 (y < 0) and y = 0
+    (x < 0) have outward normals +x and +y, and they meet at the edge x = y = 0.
+    """
+    from histscene.neural.model import TensoRF
+
+    cfg = dataclasses.replace(get_preset("tiny"), density_components=1, density_shift=0.0)
+    model = TensoRF(cfg, [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [21, 21, 9], num_images=1)
+    ax = [torch.linspace(-1, 1, r) for r in model.resolution]
+    with torch.no_grad():
+        for p in (*model.density_plane, *model.density_line):
+            p.zero_()
+        yy, xx = torch.meshgrid(ax[1], ax[0], indexing="ij")
+        model.density_plane[0][0, 0] = -sharpness * torch.maximum(xx, yy)
+        model.density_line[0][0, 0, :, 0] = 1.0
+    return model
+
+
+def test_normal_agreement_is_high_on_a_face_and_low_on_an_edge():
+    from histscene.neural.rays import _normals
+
+    model = _corner_density_model()
+    rc = dataclasses.replace(get_preset("tiny").ray_cache, normal_jitter_voxels=1.0)
+    z = torch.rand(32, generator=torch.Generator().manual_seed(0)) * 1.2 - 0.6
+    face = torch.stack([torch.zeros_like(z), torch.full_like(z, -0.6), z], 1)  # on the face x = 0, far from y = 0
+    edge = torch.stack([torch.zeros_like(z), torch.zeros_like(z), z], 1)  # on the edge itself
+    n_face, a_face = _normals(model, face, rc, torch.Generator().manual_seed(1), with_agreement=True)
+    n_edge, a_edge = _normals(model, edge, rc, torch.Generator().manual_seed(1), with_agreement=True)
+    assert torch.allclose(n_face, torch.tensor([1.0, 0.0, 0.0]).expand_as(n_face), atol=1e-3)
+    assert (a_face > 0.999).all()
+    # the jittered gradients split between +x and +y (8 random positions: some fall mostly on one side)
+    assert a_edge.median() < 0.9 and (a_edge < 0.99).all()
+
+
+def test_ray_cache_replaces_points_with_ill_defined_normals():
+    from histscene.neural.rays import _normals, build_ray_cache
+
+    model = _corner_density_model(sharpness=30.0)
+    rng = np.random.default_rng(0)
+    cams = np.c_[rng.uniform(0.3, 0.9, (20, 2)), rng.uniform(-0.5, 0.5, 20)]  # in the free quadrant x, y > 0
+    base = dataclasses.replace(get_preset("tiny").ray_cache, num_points=200, rounds=3, snap_mode="view")
+    off = build_ray_cache(model, dataclasses.replace(base, normal_min_agreement=None), progress=False, viewpoints=cams)
+    on = build_ray_cache(model, dataclasses.replace(base, normal_min_agreement=0.95), progress=False, viewpoints=cams)
+    assert off.params["normal_replaced_share"] is None
+    assert 0 < on.params["normal_replaced_share"] < 1
+    front = torch.tensor(on.points + base.normal_offset_voxels * model.voxel_m * on.normals)
+    _, agree = _normals(model, front, base, torch.Generator().manual_seed(5), with_agreement=True)
+    assert np.median(agree.numpy()) > 0.95 and on.params["normal_agreement_median"] >= 0.95
+
+    # the kept points are away from the edge: their normals are one of the two faces', not a blend
+    def face_error(c):
+        n = c.normals.astype(float)
+        return np.degrees(np.arccos(np.clip(np.maximum(n[:, 0], n[:, 1]), -1, 1)))
+
+    assert np.median(face_error(on)) <= np.median(face_error(off))
+    assert np.mean(face_error(on) > 20) < np.mean(face_error(off) > 20)
+
+
 def test_opacity_regularisers_push_alphas_toward_zero_or_one():
     from histscene.neural.model import TensoRF
 

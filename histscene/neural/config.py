@@ -44,6 +44,10 @@ class RayCacheConfig:
     normal_mode: str = "gradient"
     normal_stencil_voxels: float = 3.0  # "depth": the 4 neighbouring rays pass this far beside the point
     normal_jitter_voxels: float = 0.5  # normals: gradient averaged over 8 jittered positions this far apart
+    # a point whose 8 jittered gradients disagree (length of their sum / sum of their lengths below this, i.e.
+    # a spread of more than ~18 deg) has no well-defined normal: it is replaced by a seeded copy of a point that
+    # has one. Measured on three demo checkpoints (docs/NEURAL.md); None keeps every point
+    normal_min_agreement: float | None = 0.95
     samples_per_ray: int = 20  # IFFNeRF: 20 samples centred on the point when rendering a ray's colour
     segment_voxels: float = 4.0  # length of that marched segment, in voxels of the final grid
     seed: int = 0  # the cache is a deterministic function of (checkpoint, this config)

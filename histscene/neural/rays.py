@@ -96,18 +96,28 @@ def _initial_points(model: TensoRF, n: int, g: torch.Generator) -> torch.Tensor:
     return lo + torch.rand(n, 3, generator=g) * size
 
 
-def _normals(model: TensoRF, x: torch.Tensor, rc: RayCacheConfig, g: torch.Generator) -> torch.Tensor:
-    """n = -grad sigma / |grad sigma|, the gradient averaged over 8 jittered positions (G, 3)."""
+def _normals(model: TensoRF, x: torch.Tensor, rc: RayCacheConfig, g: torch.Generator, *, with_agreement: bool = False):
+    """n = -grad sigma / |grad sigma|, the gradient averaged over 8 jittered positions (G, 3).
+
+    With ``with_agreement`` also returns the agreement (G,) of the 8 gradients: the length of their sum over
+    the sum of their lengths (1: all point the same way; low at an edge or a corner, where the jittered
+    positions see different faces, and in fog).
+    """
     grad = torch.zeros_like(x)
+    lengths = torch.zeros(len(x), device=x.device)
     for _ in range(8):
         jit = (torch.rand(x.shape, generator=g) - 0.5) * 2 * rc.normal_jitter_voxels * model.voxel_m
         xj = (x + jit.to(x.device)).detach().requires_grad_(True)
         (gj,) = torch.autograd.grad(model.density(xj).sum(), xj)
         grad += gj
+        lengths += gj.norm(dim=1)
     n = -grad
     norm = n.norm(dim=1, keepdim=True)
     fallback = torch.tensor([0.0, 0.0, 1.0], device=x.device).expand_as(n)  # flat density: up (documented)
-    return torch.where(norm > 1e-12, n / norm.clamp_min(1e-12), fallback)
+    normals = torch.where(norm > 1e-12, n / norm.clamp_min(1e-12), fallback)
+    if not with_agreement:
+        return normals
+    return normals, (norm[:, 0] / lengths.clamp_min(1e-12)).clamp(0, 1).detach()
 
 
 @torch.no_grad()
@@ -302,6 +312,16 @@ def build_ray_cache(
         mode = rc.snap_mode if viewpoints is not None and len(viewpoints) else "normal"
         xd, normals, snapped_share = SNAP_MODES[mode](model, xd, normals, rc, g, (viewpoints, view_axes))
 
+    agreement, replaced_share = None, None
+    if rc.normal_min_agreement is not None:
+        front = xd + rc.normal_offset_voxels * model.voxel_m * normals
+        _, agreement = _normals(model, front, rc, g, with_agreement=True)
+        ok = agreement >= rc.normal_min_agreement
+        replaced_share = float(1 - ok.float().mean())
+        if ok.any():
+            pick = _refill(torch.arange(len(xd), device=dev), ok, g)
+            xd, normals, agreement = xd[pick], normals[pick], agreement[pick]
+
     pattern = isocell_directions()
     n_np = normals.detach().cpu().numpy().astype(np.float64)
     dirs = rotate_to_normals(pattern, n_np)  # (G, V, 3)
@@ -323,6 +343,10 @@ def build_ray_cache(
         "acceptance_per_epoch": acceptance,
         "snapped_share": snapped_share,
         "snap_mode": mode,
+        # points replaced because their normal was ill-defined (``normal_min_agreement``), and the agreement
+        # of the cached points' gradients (median), both None when the check is off
+        "normal_replaced_share": replaced_share,
+        "normal_agreement_median": None if agreement is None else float(agreement.median()),
         "segment_m": seg,
         "opacity": "one render step: 1 - exp(-sigma * step * distance_scale)",
     }
