@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.config import load_config
+from histscene.geometry import Pose
 from histscene.layout import SceneLayout, read_json, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -42,11 +44,77 @@ def reasons(records: list[dict]) -> dict[str, int]:
     return dict(out.most_common())
 
 
+def pose_summary(record: dict) -> dict:
+    pose = Pose.from_qt(record["qvec_wxyz"], record["tvec"])
+    return {
+        "_pose": pose,  # for the comparison across builds; not written
+        "centre": np.round(pose.centre, 2).tolist(),
+        "optical_axis": np.round(pose.rotation[2], 4).tolist(),
+        "focal_px": round(record["focal_px"], 1),
+        "inliers": record["num_inliers"],
+        "rmse_px": round(record["reproj_rmse_px"], 2),
+    }
+
+
+def _angle_deg(r: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+
+
+def frame_poses(layout: SceneLayout) -> dict[str, Pose]:
+    """cam_from_world of every posed contemporary frame of the ENU model, by file name."""
+    import pycolmap
+
+    recon = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    return {
+        im.name.split("/")[-1]: Pose(
+            np.asarray(im.cam_from_world().rotation.matrix()), np.asarray(im.cam_from_world().translation)
+        )
+        for im in recon.images.values()
+        if im.has_pose
+    }
+
+
+def across_builds(results: dict, frames: dict[str, dict[str, Pose]]) -> dict:
+    """Photos registered in more than one build: how far apart their two poses are, in two frames.
+
+    ``enu``: centre distance (m) and rotation angle (deg) in the scenes' ENU frames, which include each model's
+    own georeferencing. ``relative_to_frame``: the same, with each pose expressed in the camera frame of the
+    contemporary frame nearest to the photo that both models hold (what the photo's pose says about the scene
+    around it, independent of how each model sits on the GPS).
+    """
+    out = {}
+    labels = list(results)
+    for i, a in enumerate(labels):
+        for b in labels[i + 1 :]:
+            common = sorted(set(frames[a]) & set(frames[b]))
+            for image in sorted(set(results[a]["registered_poses"]) & set(results[b]["registered_poses"])):
+                pa, pb = (results[k]["registered_poses"][image]["_pose"] for k in (a, b))
+                entry = {
+                    "enu": {
+                        "centre_distance_m": round(float(np.linalg.norm(pa.centre - pb.centre)), 2),
+                        "rotation_deg": round(_angle_deg(pa.rotation @ pb.rotation.T), 2),
+                    }
+                }
+                if common:
+                    f = min(common, key=lambda n: float(np.linalg.norm(frames[a][n].centre - pa.centre)))
+                    fa, fb = frames[a][f], frames[b][f]
+                    ca, cb = fa.transform(pa.centre[None])[0], fb.transform(pb.centre[None])[0]
+                    ra, rb = fa.rotation @ pa.rotation.T, fb.rotation @ pb.rotation.T  # frame_from_photo
+                    entry["relative_to_frame"] = {
+                        "frame": f,
+                        "centre_distance_m": round(float(np.linalg.norm(ca - cb)), 2),
+                        "rotation_deg": round(_angle_deg(ra.T @ rb), 2),
+                    }
+                out[f"{image} {a} vs {b}"] = entry
+    return out
+
+
 def summarise(scene_dir: Path) -> dict:
     layout = SceneLayout(scene_dir)
     recon = read_json(layout.reconstruct_report)
     align = read_json(layout.alignment)
-    records = [json.loads(p.read_text()) for p in sorted(layout.registration_work.glob("*.json"))]
+    paths = sorted(layout.registration_work.glob("*.json"))
+    records = [json.loads(p.read_text()) for p in paths]
     reg = [r for r in records if r["status"] == "registered"]
     ref = [r for r in records if r["status"] == "refused"]
 
@@ -54,7 +122,15 @@ def summarise(scene_dir: Path) -> dict:
         vals = [r[key] for r in rs if r.get(key) is not None and np.isfinite(r[key])]
         return float(np.median(vals)) if vals else None
 
+    rc = load_config(layout.config).build.reconstruct if layout.config.exists() else None
     out = {
+        "settings": None
+        if rc is None
+        else {
+            "prior_sigma_m": rc.prior_sigma_m,
+            "prior_sigma_up_m": rc.prior_sigma_up_m,
+            "known_pose_refine_rotation": rc.known_pose_refine_rotation,
+        },
         "model": {
             "features": recon.get("features", "sift"),
             "images": recon["images"],
@@ -63,6 +139,10 @@ def summarise(scene_dir: Path) -> dict:
             "mean_reprojection_error_px": recon["mean_reprojection_error_px"],
             "learned_matching": {k: v for k, v in (recon.get("learned_matching") or {}).items() if k != "weights"},
             "seconds": recon.get("seconds"),
+            # known poses: how far the bundle adjustment moved the panorama centres from their GPS (ENU metres)
+            "panorama_centres_from_gps_m": (recon.get("known_poses") or {})
+            .get("centres_final", {})
+            .get("displacement_from_gps_m"),
         },
         "alignment_enu": {
             "metric": align.get("metric"),
@@ -86,6 +166,10 @@ def summarise(scene_dir: Path) -> dict:
             "refusal_reasons": reasons(records),
             "seconds_per_photo_median": med(records, "seconds"),
         },
+        # each registered pose: camera centre and optical axis in the scene's frame (ENU metres when metric)
+        "registered_poses": {
+            path.stem: pose_summary(r) for path, r in zip(paths, records, strict=True) if r["status"] == "registered"
+        },
     }
     if layout.audit.exists():
         audit = read_json(layout.audit)
@@ -105,14 +189,20 @@ def main() -> None:
     ap.add_argument("--tag", required=True, help="results file suffix")
     ap.add_argument("scenes", nargs="+", metavar="LABEL=DIR")
     args = ap.parse_args()
-    results = {}
+    results, frames = {}, {}
     for item in args.scenes:
         label, _, path = item.partition("=")
         results[label] = summarise(Path(path))
+        frames[label] = frame_poses(SceneLayout(Path(path)))
         r = results[label]["register"]
         print(f"{label}: model {results[label]['model']['registered']}/{results[label]['model']['images']} frames, "
               f"historic {r['registered']}/{r['historic']} registered, {r['refused']} refused "
               f"(max {r['max_inliers']} inliers)")  # fmt: skip
+    comparison = across_builds(results, frames)
+    for r in results.values():
+        for pose in r["registered_poses"].values():
+            del pose["_pose"]
+    results["same_photo_across_builds"] = comparison
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / f"registration_learned_{args.tag}.json"
     write_json(out, results)

@@ -274,3 +274,35 @@ def test_overlap_pairs_keep_facing_views_of_nearby_panoramas():
     assert ("a.jpg", "c.jpg") not in pairs  # C looks away from everything A sees
     assert not any("c.jpg" in p and "b.jpg" in p for p in pairs)  # 40 m apart
     assert ("a.jpg", "d.jpg") in pairs  # D (range 300-30) looks north, beyond B: A sees that too
+
+
+def test_rotations_can_be_held_at_the_headings(panorama_scene):
+    """known_pose_refine_rotation=False: the panoramas keep their headings' relative rotations.
+
+    The pose-prior adjustment first aligns the whole model to the GPS (one similarity), so every frame may turn
+    by the same small rotation; no frame turns against another.
+    """
+    from histscene.build.known_poses import reconstruct_known_poses
+
+    cfg, layout, _ = panorama_scene
+    if not layout.database.exists():
+        reconstruct.run(scene=cfg, layout=layout)
+    manifest = pd.read_parquet(layout.manifest("contemporary"))
+    origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
+    heading = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
+
+    def turn_spread_deg(refine: bool) -> float:
+        kp_cfg = ReconstructConfig(known_pose_guided_matching=False, known_pose_refine_rotation=refine)
+        recon, _ = reconstruct_known_poses(layout.database, manifest, origin, kp_cfg)
+        turns = [
+            # cam_from_world = cam_from_enu(heading) @ enu_from_model: the model-wide rotation
+            cam_from_enu_heading(heading[image.name]).T @ image.cam_from_world().rotation.matrix()
+            for image in recon.images.values()
+            if image.has_pose and image.name in heading
+        ]
+        assert len(turns) >= 15
+        angles = [np.arccos(np.clip((np.trace(t @ turns[0].T) - 1) / 2, -1, 1)) for t in turns]
+        return float(np.degrees(max(angles)))
+
+    assert turn_spread_deg(False) < 0.01
+    assert turn_spread_deg(True) > 0.1  # the recorded headings are ~1° off each: refined, they move apart

@@ -358,7 +358,7 @@ def _adjust_bundle(mapper, recon, cfg: ReconstructConfig, opts, gps_by_image: di
     Without priors: the mapper's own global bundle adjustment (gauge fixed by two frames: scale and
     position drift with the weak matches).
     """
-    ba = _ba_options(cfg)
+    ba = _ba_options(cfg, refine_rotation=cfg.known_pose_refine_rotation)
     if gps_by_image is None:
         mapper.adjust_global_bundle(opts, ba)
         return
