@@ -80,7 +80,7 @@ class ReconstructConfig:
     known_pose_min_frame_points: int = 15  # known poses: a rig frame needs this many observations to stay
     known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
     # known poses: False holds every rig frame's rotation at its heading (level camera) and refines positions
-    # only: for panoramas whose headings come from the capture's own orientation sensors (Street View)
+    # only; on montbenon-dev's Street View headings that registered 0 archival photos against 5 (REGISTRATION.md)
     known_pose_refine_rotation: bool = True
     known_pose_gps_prior: bool = True  # known poses: GPS position priors (prior_sigma_m, _up_m) fix the BA gauge
     known_pose_guided_matching: bool = True  # known poses: re-match posed pairs along epipolar lines, map again

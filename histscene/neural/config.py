@@ -46,7 +46,7 @@ class RayCacheConfig:
     normal_jitter_voxels: float = 0.5  # normals: gradient averaged over 8 jittered positions this far apart
     # a point whose 8 jittered gradients disagree (length of their sum / sum of their lengths below this, i.e.
     # a spread of more than ~18 deg) has no well-defined normal: it is replaced by a seeded copy of a point that
-    # has one. Measured on three demo checkpoints (docs/NEURAL.md); None keeps every point
+    # has one. Measured on five demo checkpoints (docs/NEURAL.md): 20.3 -> 17.1 deg on the preset's; None keeps all
     normal_min_agreement: float | None = 0.95
     samples_per_ray: int = 20  # IFFNeRF: 20 samples centred on the point when rendering a ray's colour
     segment_voxels: float = 4.0  # length of that marched segment, in voxels of the final grid
