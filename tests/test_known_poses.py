@@ -306,3 +306,33 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
 
     assert turn_spread_deg(False) < 0.01
     assert turn_spread_deg(True) > 0.1  # the recorded headings are ~1° off each: refined, they move apart
+
+
+def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(panorama_scene, tmp_path):
+    """rotations_from_best_sibling: p4_4 (recorded only as 285:315, truly 300°) gets its rotation from the
+    homography to the p4 frame it shares the most matches with, and joins the p4 rig."""
+    import shutil
+
+    from histscene.build.reconstruct import sibling_rotations
+    from histscene.build.rigs import heading_of, write_pano_rigs
+
+    cfg, layout, _ = panorama_scene
+    if not layout.database.exists():
+        reconstruct.run(scene=cfg, layout=layout)
+    manifest = pd.read_parquet(layout.manifest("contemporary"))
+    rotations = sibling_rotations(layout.database, manifest, min_inliers=30)
+    p44 = next(p for p in manifest["path"] if p.endswith("p4_4.png"))
+    assert set(rotations) == {p44}  # the one frame without a numeric heading
+    recorded = dict(zip(manifest["path"], manifest["compass_deg"], strict=True))
+    p40 = next(p for p in manifest["path"] if p.endswith("p4_0.png"))
+    # relative to a sibling, the rotation is the true one (the panorama's ~1° heading error is shared)
+    rel = rotations[p44] @ cam_from_enu_heading(recorded[p40]).T
+    true_rel = cam_from_enu_heading(HEADINGS[4]) @ cam_from_enu_heading(HEADINGS[0]).T
+    assert np.degrees(np.arccos(np.clip((np.trace(rel @ true_rel.T) - 1) / 2, -1, 1))) < 1.0
+    assert abs((heading_of(rotations[p44]) - 300 + 180) % 360 - 180) < 4.0
+    db = tmp_path / "rigs.db"
+    shutil.copy(layout.database, db)
+    without = write_pano_rigs(db, manifest)
+    with_sibling = write_pano_rigs(db, manifest, rotations=rotations)
+    assert with_sibling["images_in_rigs"] == without["images_in_rigs"] + 1
+    assert with_sibling["rigs"] == without["rigs"]

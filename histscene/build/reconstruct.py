@@ -28,6 +28,7 @@ import pycolmap
 from histscene.build.ingest import read_manifest
 from histscene.build.known_poses import can_use_known_poses, reconstruct_known_poses
 from histscene.build.rigs import (
+    cam_from_enu_heading,
     duplicate_primary,
     focal_from_rotation,
     pano_groups,
@@ -252,6 +253,55 @@ def missing_headings(database: Path, manifest: pd.DataFrame) -> dict[str, float]
     return out
 
 
+def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: int) -> dict[str, np.ndarray]:
+    """cam_from_enu (3, 3) of frames without a numeric heading, from their best same-panorama sibling.
+
+    For each such frame, the sibling with a recorded heading that it shares the most verified matches with: the
+    homography refitted on those matches (RANSAC, 3 px; at least ``min_inliers`` inliers), at the two cameras'
+    focal priors (principal points at the centres), gives ``sibling_from_frame`` = the rotation nearest to
+    ``K⁻¹ H K``; the frame's rotation is that applied to the sibling's (level, at its heading). A pair whose
+    homography is not close to a rotation (singular values more than 2 % apart) is left out.
+    """
+    import cv2
+
+    groups = pano_groups(manifest)
+    known = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
+    out: dict[str, np.ndarray] = {}
+    db = pycolmap.Database.open(database)
+    try:
+        images = {im.name: im for im in db.read_all_images()}
+        for path in sorted(p for p in manifest["path"] if p not in known and p in images and p in groups):
+            a = images[path]
+            best = None
+            for sib in (p for p in known if groups.get(p) == groups[path] and p in images):
+                b = images[sib]
+                if not db.exists_two_view_geometry(a.image_id, b.image_id):
+                    continue
+                m = np.asarray(db.read_two_view_geometry(a.image_id, b.image_id).inlier_matches)
+                if len(m) >= min_inliers and (best is None or len(m) > len(best[1])):
+                    best = (sib, m)
+            if best is None:
+                continue
+            sib, m = best
+            b = images[sib]
+            ka = np.asarray(db.read_keypoints(a.image_id))[:, :2]
+            kb = np.asarray(db.read_keypoints(b.image_id))[:, :2]
+            h, mask = cv2.findHomography(ka[m[:, 0]], kb[m[:, 1]], cv2.RANSAC, 3.0)
+            if h is None or mask.sum() < min_inliers:
+                continue
+            k = [np.array([[c.focal_length, 0, c.width / 2], [0, c.focal_length, c.height / 2], [0, 0, 1]])
+                 for c in (db.read_camera(a.camera_id), db.read_camera(b.camera_id))]  # fmt: skip
+            rel = np.linalg.inv(k[1]) @ h @ k[0]
+            u, sv, vt = np.linalg.svd(rel)
+            if sv[0] / sv[2] > 1.02:
+                continue
+            r = u @ vt * np.sign(np.linalg.det(u @ vt))
+            out[path] = r.T @ cam_from_enu_heading(known[sib])
+    finally:
+        db.close()
+    return out
+
+
 def _write_position_priors(database: Path, manifest: pd.DataFrame, origin, cfg: ReconstructConfig) -> int:
     """GPS positions (ENU metres, height = origin + ``prior_height_m``) as the mapper's position priors."""
     rows = manifest.set_index("path")
@@ -429,8 +479,12 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         rigs = {}
         if (cfg.pano_rigs and method == "pano") or mapper == "known_poses":
             headings = missing_headings(tmp_db, manifest) if cfg.estimate_missing_headings else {}
-            rigs = write_pano_rigs(tmp_db, manifest, headings)
+            rotations = {}
+            if cfg.rotations_from_best_sibling:
+                rotations = sibling_rotations(tmp_db, manifest, min_inliers=cfg.sibling_min_inliers)
+            rigs = write_pano_rigs(tmp_db, manifest, headings, rotations)
             rigs["headings_from_homographies"] = len(headings)
+            rigs["rotations_from_best_sibling"] = len(rotations)
             log.info(f"reconstruct: panoramas as camera rigs: {rigs}")
 
         t0 = time.perf_counter()

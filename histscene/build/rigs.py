@@ -204,13 +204,20 @@ def yaw_from_rotation_homography(h: np.ndarray, focal_px: float, width: int, hei
     return float(yaw) if tilt < 10 else float("nan")
 
 
-def write_pano_rigs(database, manifest: pd.DataFrame, headings: dict[str, float] | None = None) -> dict:
+def write_pano_rigs(
+    database,
+    manifest: pd.DataFrame,
+    headings: dict[str, float] | None = None,
+    rotations: dict[str, np.ndarray] | None = None,
+) -> dict:
     """Model each panorama as a camera rig: its frames share the rig's pose (one centre), each is a sensor
     whose rotation from the rig follows its heading (``compass_deg``; level cameras assumed).
 
     Replaces the database's rigs and frames: one rig + one frame per panorama group of ≥ 2 frames with known
     headings (reference sensor: the first frame); every other image keeps a trivial rig of its own. Returns
-    diagnostics (counts). ``headings``: path -> heading (degrees) for frames whose manifest heading is missing.
+    diagnostics (counts). ``headings``: path -> heading (degrees) for frames whose manifest heading is missing;
+    ``rotations``: path -> cam_from_enu (3, 3) for frames whose rotation is known in full (they override a
+    missing heading, never a recorded one).
     """
     import pycolmap  # local: rigs.py's pure functions do not need it
 
@@ -220,13 +227,16 @@ def write_pano_rigs(database, manifest: pd.DataFrame, headings: dict[str, float]
     for path, value in (headings or {}).items():
         if not np.isfinite(heading.get(path, np.nan)):
             heading[path] = value
+    rotation = {p: cam_from_enu_heading(h) for p, h in heading.items() if h is not None and np.isfinite(h)}
+    for path, value in (rotations or {}).items():
+        if path not in rotation or path in (headings or {}):
+            rotation[path] = np.asarray(value, float)
     db = pycolmap.Database.open(database)
     try:
         images = sorted(db.read_all_images(), key=lambda im: im.name)
         members: dict[str, list] = {}
         for im in images:
-            h = heading.get(im.name)
-            if h is not None and np.isfinite(h):
+            if im.name in rotation:
                 members.setdefault(groups.get(im.name, f"img:{im.name}"), []).append(im)
         rigged = {k: v for k, v in members.items() if len(v) >= 2}
         in_rig = {im.image_id for v in rigged.values() for im in v}
@@ -236,11 +246,11 @@ def write_pano_rigs(database, manifest: pd.DataFrame, headings: dict[str, float]
         for key in sorted(rigged):
             ims = rigged[key]
             ref = ims[0]
-            r_ref = cam_from_enu_heading(heading[ref.name])
+            r_ref = rotation[ref.name]
             rig = pycolmap.Rig()
             rig.add_ref_sensor(pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=ref.camera_id))
             for im in ims[1:]:
-                rel = cam_from_enu_heading(heading[im.name]) @ r_ref.T
+                rel = rotation[im.name] @ r_ref.T
                 rig.add_sensor(
                     pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=im.camera_id),
                     pycolmap.Rigid3d(pycolmap.Rotation3d(rel), np.zeros(3)),
