@@ -57,8 +57,9 @@ class ReconstructConfig:
     estimate_missing_headings: bool = False  # rigs: headings of frames without one from homographies (hurt here)
     # rigs: a frame without a numeric heading joins its panorama's rig at the rotation of its homography to the
     # sibling it shares the most verified matches with (no level-camera assumption); the images are then trusted
-    # over a recorded heading range. Takes precedence over estimate_missing_headings
-    rotations_from_best_sibling: bool = False
+    # over a recorded heading range. Takes precedence over estimate_missing_headings. montbenon-dev, learned:
+    # 170 -> 193/210 frames in the model, 2 -> 6/39 archival photos registered (REGISTRATION.md)
+    rotations_from_best_sibling: bool = True
     sibling_min_inliers: int = 100  # ... homography inliers (3 px) that sibling pair needs
     mapper_preset: str = "auto"  # auto | default | rig (reconstruct.MAPPER_PRESETS; auto: rig when rigs are used)
     pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position); see REGISTRATION.md

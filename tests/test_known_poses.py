@@ -83,13 +83,13 @@ def test_known_poses_put_the_frames_in_one_metric_model(panorama_scene):
             row = manifest.loc[image.name]
             gps.append(np.asarray(geodetic_to_enu(row["lat"], row["lon"], 0.0, origin), float).reshape(3))
     got, want, gps = np.array(got), np.array(want), np.array(gps)
-    # frames of one panorama (its rig) keep one centre; p4_4 (heading range) is registered at that centre,
-    # its rotation solved alone (rotation_at_centre), and the bundle adjustment keeps it there
+    # frames of one panorama (its rig) keep one centre; p4_4 (heading range only) joins the p4 rig at the
+    # rotation of its homography to its best-matched sibling (rotations_from_best_sibling, the default)
     for p in range(len(CENTRES)):
         members = [g for n, g in zip(names, got, strict=True) if n.startswith(f"p{p}_")]
         if len(members) > 1:
             assert np.ptp(np.array(members), axis=0).max() < 0.3
-    assert summary["known_poses"]["frames_registered_at_panorama_centre"] >= 1
+    assert summary["rigs"]["rotations_from_best_sibling"] == 1
     by_name = {im.name.split("local-")[-1]: im for im in model.images.values() if im.has_pose}
     assert "p4_4.png" in by_name and "p4_0.png" in by_name
     rel = (
@@ -332,7 +332,16 @@ def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(pan
     assert abs((heading_of(rotations[p44]) - 300 + 180) % 360 - 180) < 4.0
     db = tmp_path / "rigs.db"
     shutil.copy(layout.database, db)
-    without = write_pano_rigs(db, manifest)
     with_sibling = write_pano_rigs(db, manifest, rotations=rotations)
+    without = write_pano_rigs(db, manifest)
     assert with_sibling["images_in_rigs"] == without["images_in_rigs"] + 1
     assert with_sibling["rigs"] == without["rigs"]
+    # without it, p4_4 is a frame of its own: registered at its panorama's centre, its rotation solved alone
+    # (rotation_at_centre) and checked against its recorded range
+    from histscene.build.known_poses import reconstruct_known_poses
+
+    origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
+    recon, info = reconstruct_known_poses(db, manifest, origin, ReconstructConfig(known_pose_guided_matching=False))
+    assert info["frames_registered_at_panorama_centre"] >= 1
+    posed = {im.name for im in recon.images.values() if im.has_pose}
+    assert p44 in posed
