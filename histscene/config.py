@@ -59,7 +59,7 @@ class ReconstructConfig:
     # sibling it shares the most verified matches with (no level-camera assumption); the images are then trusted
     # over a recorded heading range. Takes precedence over estimate_missing_headings. montbenon-dev, learned:
     # 170 -> 193/210 frames in the model, 2 -> 6/39 archival photos registered (REGISTRATION.md)
-    rotations_from_best_sibling: bool = True
+    rotations_from_best_sibling: bool = True  # rigs: heading-less frames placed by their best sibling's homography
     sibling_min_inliers: int = 100  # ... homography inliers (3 px) that sibling pair needs
     mapper_preset: str = "auto"  # auto | default | rig (reconstruct.MAPPER_PRESETS; auto: rig when rigs are used)
     pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position); see REGISTRATION.md
@@ -87,7 +87,7 @@ class ReconstructConfig:
     known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
     # known poses: False holds every rig frame's rotation at its heading (level camera) and refines positions
     # only; on montbenon-dev's Street View headings that registered 0 archival photos against 5 (REGISTRATION.md)
-    known_pose_refine_rotation: bool = True
+    known_pose_refine_rotation: bool = True  # known poses: False holds rig rotations at their headings (worse here)
     known_pose_gps_prior: bool = True  # known poses: GPS position priors (prior_sigma_m, _up_m) fix the BA gauge
     known_pose_guided_matching: bool = True  # known poses: re-match posed pairs along epipolar lines, map again
     known_pose_guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px
