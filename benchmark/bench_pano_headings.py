@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 import pycolmap
 from scipy.optimize import minimize_scalar
 
-from histscene.build.rigs import cam_from_enu_heading, heading_ranges, pano_groups
+from histscene.build.reconstruct import pair_homography
+from histscene.build.rigs import cam_from_enu_heading, heading_ranges, nearest_rotation, pano_groups
 from histscene.layout import SceneLayout, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -36,24 +36,15 @@ def _intrinsics(f: float, width: int, height: int) -> np.ndarray:
     return np.array([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]])
 
 
-def _rotation_defect(m: np.ndarray) -> float:
-    s = np.linalg.svd(m, compute_uv=False)
-    return float(s[0] / s[2] - 1)  # 0 for a scaled rotation
-
-
 def rotation_from_homography(h: np.ndarray, k_sibling: np.ndarray, size: tuple[int, int], f_sibling: float):
     """(cam_sibling_from_cam_frame (3, 3), the frame's focal px, defect) for ``h`` mapping frame px -> sibling px."""
     w, hgt = size
 
     def cost(f: float) -> float:
-        return _rotation_defect(np.linalg.inv(k_sibling) @ h @ _intrinsics(f, w, hgt))
+        return nearest_rotation(np.linalg.inv(k_sibling) @ h @ _intrinsics(f, w, hgt))[1] - 1  # 0: a rotation
 
     best = minimize_scalar(cost, bounds=(0.3 * f_sibling, 4 * f_sibling), method="bounded")
-    m = np.linalg.inv(k_sibling) @ h @ _intrinsics(best.x, w, hgt)
-    u, _, vt = np.linalg.svd(m)
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        r = -r
+    r, _ = nearest_rotation(np.linalg.inv(k_sibling) @ h @ _intrinsics(best.x, w, hgt))
     return r, float(best.x), float(best.fun)
 
 
@@ -79,9 +70,7 @@ def main() -> None:
                 matches = np.asarray(db.read_two_view_geometry(a.image_id, b.image_id).inlier_matches)
                 if len(matches) < MIN_MATCHES:
                     continue
-                ka = np.asarray(db.read_keypoints(a.image_id))[:, :2]
-                kb = np.asarray(db.read_keypoints(b.image_id))[:, :2]
-                h, mask = cv2.findHomography(ka[matches[:, 0]], kb[matches[:, 1]], cv2.RANSAC, 3.0)
+                h, inliers = pair_homography(db, a, b, matches)
                 if h is None:
                     continue
                 cam_a, cam_b = db.read_camera(a.camera_id), db.read_camera(b.camera_id)
@@ -94,7 +83,7 @@ def main() -> None:
                     {
                         "sibling": Path(sib).name,
                         "sibling_heading_deg": known[sib],
-                        "homography_inliers": int(mask.sum()),
+                        "homography_inliers": inliers,
                         "focal_px": round(f_a, 1),
                         "sibling_focal_px": round(f_b, 1),
                         "rotation_defect": round(defect, 4),

@@ -31,6 +31,7 @@ from histscene.build.rigs import (
     cam_from_enu_heading,
     duplicate_primary,
     focal_from_rotation,
+    nearest_rotation,
     pano_groups,
     pano_pairs,
     write_pano_rigs,
@@ -253,6 +254,23 @@ def missing_headings(database: Path, manifest: pd.DataFrame) -> dict[str, float]
     return out
 
 
+def pair_homography(db: pycolmap.Database, image_a, image_b, matches: np.ndarray) -> tuple[np.ndarray | None, int]:
+    """The homography (3, 3; image-a px -> image-b px) refitted on a pair's matches (K, 2) by RANSAC at 3 px,
+    and its inlier count (None, 0 when there is none)."""
+    import cv2
+
+    ka = np.asarray(db.read_keypoints(image_a.image_id))[:, :2]
+    kb = np.asarray(db.read_keypoints(image_b.image_id))[:, :2]
+    h, mask = cv2.findHomography(ka[matches[:, 0]], kb[matches[:, 1]], cv2.RANSAC, 3.0)
+    return (None, 0) if h is None else (h, int(mask.sum()))
+
+
+def _intrinsics(camera: pycolmap.Camera) -> np.ndarray:
+    """K (3, 3) at the camera's focal prior, principal point at the image centre."""
+    f = camera.focal_length
+    return np.array([[f, 0, camera.width / 2], [0, f, camera.height / 2], [0, 0, 1.0]])
+
+
 def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: int) -> dict[str, np.ndarray]:
     """cam_from_enu (3, 3) of frames without a numeric heading, from their best same-panorama sibling.
 
@@ -262,8 +280,6 @@ def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: in
     ``K⁻¹ H K``; the frame's rotation is that applied to the sibling's (level, at its heading). A pair whose
     homography is not close to a rotation (singular values more than 2 % apart) is left out.
     """
-    import cv2
-
     groups = pano_groups(manifest)
     known = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
     out: dict[str, np.ndarray] = {}
@@ -284,19 +300,14 @@ def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: in
                 continue
             sib, m = best
             b = images[sib]
-            ka = np.asarray(db.read_keypoints(a.image_id))[:, :2]
-            kb = np.asarray(db.read_keypoints(b.image_id))[:, :2]
-            h, mask = cv2.findHomography(ka[m[:, 0]], kb[m[:, 1]], cv2.RANSAC, 3.0)
-            if h is None or mask.sum() < min_inliers:
+            h, inliers = pair_homography(db, a, b, m)
+            if h is None or inliers < min_inliers:
                 continue
-            k = [np.array([[c.focal_length, 0, c.width / 2], [0, c.focal_length, c.height / 2], [0, 0, 1]])
-                 for c in (db.read_camera(a.camera_id), db.read_camera(b.camera_id))]  # fmt: skip
-            rel = np.linalg.inv(k[1]) @ h @ k[0]
-            u, sv, vt = np.linalg.svd(rel)
-            if sv[0] / sv[2] > 1.02:
+            k_a, k_b = _intrinsics(db.read_camera(a.camera_id)), _intrinsics(db.read_camera(b.camera_id))
+            sib_from_frame, spread = nearest_rotation(np.linalg.inv(k_b) @ h @ k_a)
+            if spread > 1.02:
                 continue
-            r = u @ vt * np.sign(np.linalg.det(u @ vt))
-            out[path] = r.T @ cam_from_enu_heading(known[sib])
+            out[path] = sib_from_frame.T @ cam_from_enu_heading(known[sib])
     finally:
         db.close()
     return out

@@ -187,6 +187,16 @@ def cam_from_enu_heading(heading_deg: float) -> np.ndarray:
     return np.stack([x, y, z])
 
 
+def nearest_rotation(m: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rotation (3, 3) nearest to ``m`` (3, 3; any scale or sign) and how far ``m`` is from a scaled
+    rotation: the ratio of its largest to its smallest singular value (1 for a rotation)."""
+    u, sv, vt = np.linalg.svd(m)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        r = -r
+    return r, float(sv[0] / sv[2]) if sv[2] > 0 else float("inf")
+
+
 def yaw_from_rotation_homography(h: np.ndarray, focal_px: float, width: int, height: int) -> float:
     """Heading change (degrees, clockwise seen from above) from image 1 to image 2 of a pure-rotation pair.
 
@@ -194,11 +204,7 @@ def yaw_from_rotation_homography(h: np.ndarray, focal_px: float, width: int, hei
     the (level) camera's y axis is the heading change. NaN when the rotation is not close to a pure yaw.
     """
     k = np.array([[focal_px, 0, width / 2.0], [0, focal_px, height / 2.0], [0, 0, 1.0]])
-    m = np.linalg.inv(k) @ h @ k
-    u, _, vt = np.linalg.svd(m)
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        r = -r
+    r, _ = nearest_rotation(np.linalg.inv(k) @ h @ k)
     yaw = np.degrees(np.arctan2(-r[0, 2], r[0, 0]))
     tilt = np.degrees(np.arccos(np.clip(r[1, 1], -1, 1)))  # rotation away from the y (vertical) axis
     return float(yaw) if tilt < 10 else float("nan")
@@ -224,13 +230,12 @@ def write_pano_rigs(
     groups = pano_groups(manifest)
     heading = dict(zip(manifest["path"], manifest.get("compass_deg", pd.Series(np.nan, index=manifest.index)),
                        strict=True))  # fmt: skip
+    recorded = {p for p, h in heading.items() if h is not None and np.isfinite(h)}
     for path, value in (headings or {}).items():
         if not np.isfinite(heading.get(path, np.nan)):
             heading[path] = value
     rotation = {p: cam_from_enu_heading(h) for p, h in heading.items() if h is not None and np.isfinite(h)}
-    for path, value in (rotations or {}).items():
-        if path not in rotation or path in (headings or {}):
-            rotation[path] = np.asarray(value, float)
+    rotation.update({p: np.asarray(r, float) for p, r in (rotations or {}).items() if p not in recorded})
     db = pycolmap.Database.open(database)
     try:
         images = sorted(db.read_all_images(), key=lambda im: im.name)
