@@ -53,14 +53,18 @@ class ReconstructConfig:
     match_max_ratio: float = 0.8  # SIFT ratio test of contemporary matching (COLMAP's default)
     pano_match_max_ratio: float = 0.8  # ... with pano pairing (0.9: 10x the points, but a collapsed model)
     focal_from_panoramas: bool = True  # pano pairing: focal prior from pure-rotation homographies in a panorama
-    pano_rigs: bool = True  # pano pairing: each panorama a camera rig (one centre, rotations from headings)
+    pano_rigs: bool = True  # pano pairing: each panorama a camera rig (one centre; frame rotations as below)
     estimate_missing_headings: bool = False  # rigs: headings of frames without one from homographies (hurt here)
     # rigs: a frame without a numeric heading joins its panorama's rig at the rotation of its homography to the
     # sibling it shares the most verified matches with (no level-camera assumption); the images are then trusted
     # over a recorded heading range. Takes precedence over estimate_missing_headings. montbenon-dev, learned:
     # 170 -> 193/210 frames in the model, 2 -> 6/39 archival photos registered (REGISTRATION.md)
     rotations_from_best_sibling: bool = True  # rigs: heading-less frames placed by their best sibling's homography
-    sibling_min_inliers: int = 100  # ... homography inliers (3 px) that sibling pair needs
+    # rigs: every frame's rotation in its panorama from the homographies of all its sibling pairs (rotation
+    # averaging; the vertical from the axis the frames turn about, the yaw fitted to the recorded headings).
+    # Supersedes the option above. montbenon-dev: every frame was cut 20° above the horizon (REGISTRATION.md)
+    rotations_from_homographies: bool = True  # rigs: frame rotations from sibling homographies, not headings
+    sibling_min_inliers: int = 100  # homography inliers (3 px) a sibling pair needs for the two options above
     mapper_preset: str = "auto"  # auto | default | rig (reconstruct.MAPPER_PRESETS; auto: rig when rigs are used)
     pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position); see REGISTRATION.md
     prior_sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior (street-level GPS, metres)
@@ -85,9 +89,10 @@ class ReconstructConfig:
     known_pose_heading_margin_deg: float = 10.0  # known poses: a frame with a heading range must face within it ± this
     known_pose_min_frame_points: int = 15  # known poses: a rig frame needs this many observations to stay
     known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
-    # known poses: False holds every rig frame's rotation at its heading (level camera) and refines positions
-    # only; on montbenon-dev's Street View headings that registered 0 archival photos against 5 (REGISTRATION.md)
-    known_pose_refine_rotation: bool = True  # known poses: False holds rig rotations at their headings (worse here)
+    # known poses: False holds every rig frame's rotation where the rigs start it (sibling homographies, else its
+    # heading as a level camera) and refines positions only; on montbenon-dev with level headings that
+    # registered 0 archival photos against 5 (REGISTRATION.md)
+    known_pose_refine_rotation: bool = True  # known poses: False holds rig rotations at their start (worse here)
     known_pose_gps_prior: bool = True  # known poses: GPS position priors (prior_sigma_m, _up_m) fix the BA gauge
     known_pose_guided_matching: bool = True  # known poses: re-match posed pairs along epipolar lines, map again
     known_pose_guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px

@@ -84,12 +84,14 @@ def test_known_poses_put_the_frames_in_one_metric_model(panorama_scene):
             gps.append(np.asarray(geodetic_to_enu(row["lat"], row["lon"], 0.0, origin), float).reshape(3))
     got, want, gps = np.array(got), np.array(want), np.array(gps)
     # frames of one panorama (its rig) keep one centre; p4_4 (heading range only) joins the p4 rig at the
-    # rotation of its homography to its best-matched sibling (rotations_from_best_sibling, the default)
+    # rotation its homographies with its siblings give (rotations_from_homographies, the default)
     for p in range(len(CENTRES)):
         members = [g for n, g in zip(names, got, strict=True) if n.startswith(f"p{p}_")]
         if len(members) > 1:
             assert np.ptp(np.array(members), axis=0).max() < 0.3
-    assert summary["rigs"]["rotations_from_best_sibling"] == 1
+    averaged = summary["rigs"]["rotations_from_homographies"]
+    assert averaged["frames"] == 25 and averaged["frames_without_recorded_heading"] == 1
+    assert abs(averaged["elevation_deg"]["median"]) < 1.0  # the frames were rendered level
     by_name = {im.name.split("local-")[-1]: im for im in model.images.values() if im.has_pose}
     assert "p4_4.png" in by_name and "p4_0.png" in by_name
     rel = (
@@ -277,26 +279,29 @@ def test_overlap_pairs_keep_facing_views_of_nearby_panoramas():
 
 
 def test_rotations_can_be_held_at_the_headings(panorama_scene):
-    """known_pose_refine_rotation=False: the panoramas keep their headings' relative rotations.
+    """known_pose_refine_rotation=False: the panoramas keep the relative rotations their rigs start from (the
+    sibling homographies' here, ``rotations_from_homographies``).
 
     The pose-prior adjustment first aligns the whole model to the GPS (one similarity), so every frame may turn
     by the same small rotation; no frame turns against another.
     """
     from histscene.build.known_poses import reconstruct_known_poses
+    from histscene.build.reconstruct import homography_rotations
 
     cfg, layout, _ = panorama_scene
     if not layout.database.exists():
         reconstruct.run(scene=cfg, layout=layout)
     manifest = pd.read_parquet(layout.manifest("contemporary"))
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
+    start, _ = homography_rotations(layout.database, manifest, min_inliers=cfg.build.reconstruct.sibling_min_inliers)
     heading = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
 
     def turn_spread_deg(refine: bool) -> float:
         kp_cfg = ReconstructConfig(known_pose_guided_matching=False, known_pose_refine_rotation=refine)
-        recon, _ = reconstruct_known_poses(layout.database, manifest, origin, kp_cfg)
+        recon, _ = reconstruct_known_poses(layout.database, manifest, origin, kp_cfg, rotations=start)
         turns = [
-            # cam_from_world = cam_from_enu(heading) @ enu_from_model: the model-wide rotation
-            cam_from_enu_heading(heading[image.name]).T @ image.cam_from_world().rotation.matrix()
+            # cam_from_world = cam_from_enu (at the start) @ enu_from_model: the model-wide rotation
+            start[image.name].T @ image.cam_from_world().rotation.matrix()
             for image in recon.images.values()
             if image.has_pose and image.name in heading
         ]
@@ -305,7 +310,7 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
         return float(np.degrees(max(angles)))
 
     assert turn_spread_deg(False) < 0.01
-    assert turn_spread_deg(True) > 0.1  # the recorded headings are ~1° off each: refined, they move apart
+    assert turn_spread_deg(True) > 0.1  # refined, the frames move apart (bundle adjustment of noisy GPS + matches)
 
 
 def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(panorama_scene, tmp_path):

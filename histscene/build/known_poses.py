@@ -5,9 +5,10 @@ discover every pose from the matches, and on weak inter-panorama matches (real p
 inliers per pair, watermarks) it falls apart into fragments or collapses. Here the poses are *given* and only
 corrected:
 
-1. every panorama is one rig frame (``rigs.write_pano_rigs``: sensors rotated by their heading differences,
-   level cameras) whose initial pose is its GPS position (ENU metres about the scene origin, at an assumed
-   camera height) and the heading of its reference frame (``rigs.cam_from_enu_heading``);
+1. every panorama is one rig frame (``rigs.write_pano_rigs``: sensors rotated as their sibling homographies
+   say, ``reconstruct.homography_rotations``, else by their heading differences as level cameras) whose
+   initial pose is its GPS position (ENU metres about the scene origin, at an assumed camera height) and the
+   rotation of its reference frame (from the homographies, else ``rigs.cam_from_enu_heading``);
 2. the database's verified matches are triangulated with these poses held fixed, first with a loose angular
    tolerance (GPS is metres off);
 3. bundle adjustment with the rig poses free, sensor-from-rig and the intrinsics (focal prior of the
@@ -83,12 +84,18 @@ def _group_gps_centres(manifest: pd.DataFrame, origin, height_m: float) -> tuple
 
 
 def _initial_rig_poses(
-    recon: pycolmap.Reconstruction, manifest: pd.DataFrame, origin, height_m: float
+    recon: pycolmap.Reconstruction,
+    manifest: pd.DataFrame,
+    origin,
+    height_m: float,
+    rotations: dict[str, np.ndarray] | None = None,
 ) -> dict[int, np.ndarray]:
     """frame_id -> (3,) ENU centre (metres) for every frame whose reference image has GPS and a heading.
 
-    Sets the frame's ``rig_from_world`` (rig = its reference sensor) and registers it in ``recon``.
+    Sets the frame's ``rig_from_world`` (rig = its reference sensor: its rotation from ``rotations`` where
+    given, else from its recorded heading, level) and registers it in ``recon``.
     """
+    rotations = rotations or {}
     rows = manifest.set_index("path")
     groups, group_centre = _group_gps_centres(manifest, origin, height_m)
     out: dict[int, np.ndarray] = {}
@@ -102,7 +109,7 @@ def _initial_rig_poses(
         centre = group_centre.get(groups[name])
         if centre is None or not np.isfinite(heading):
             continue
-        r = cam_from_enu_heading(float(heading))
+        r = rotations[name] if name in rotations else cam_from_enu_heading(float(heading))
         frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ centre)
         recon.register_frame(frame_id)
         out[frame_id] = centre
@@ -511,7 +518,12 @@ def guided_rematch(database: Path, recon: pycolmap.Reconstruction, cfg: Reconstr
 
 
 def reconstruct_known_poses(
-    database: Path, manifest: pd.DataFrame, origin: tuple[float, float, float], cfg: ReconstructConfig
+    database: Path,
+    manifest: pd.DataFrame,
+    origin: tuple[float, float, float],
+    cfg: ReconstructConfig,
+    *,
+    rotations: dict[str, np.ndarray] | None = None,
 ) -> tuple[pycolmap.Reconstruction, dict]:
     """Known-pose reconstruction (module docstring) from a matched database whose rigs/frames are written.
 
@@ -520,9 +532,10 @@ def reconstruct_known_poses(
     ``cam_from_world``, frame ≈ ENU metres) and diagnostics. With ``known_pose_guided_matching`` the posed
     pairs are re-matched under the first model's poses (``guided_rematch``, rewriting their two-view
     geometries in ``database``) and the mapping runs again from them (diagnostics ``guided_matching`` and
-    ``first_pass``).
+    ``first_pass``). ``rotations``: cam_from_enu of frames known better than from their recorded heading (a rig
+    frame starts at its reference frame's; ``reconstruct.homography_rotations``).
     """
-    recon, diag = _map_known_poses(database, manifest, origin, cfg)
+    recon, diag = _map_known_poses(database, manifest, origin, cfg, rotations)
     if not cfg.known_pose_guided_matching:
         return recon, diag
     t0 = time.perf_counter()
@@ -530,12 +543,16 @@ def reconstruct_known_poses(
     guided["seconds"] = round(time.perf_counter() - t0, 2)
     first = {"registered_images": recon.num_reg_images(), "points3D": recon.num_points3D()}
     log.info(f"known poses: guided matching under the first model's poses: {guided}")
-    recon, diag = _map_known_poses(database, manifest, origin, cfg)
+    recon, diag = _map_known_poses(database, manifest, origin, cfg, rotations)
     return recon, {**diag, "guided_matching": guided, "first_pass": first}
 
 
 def _map_known_poses(
-    database: Path, manifest: pd.DataFrame, origin: tuple[float, float, float], cfg: ReconstructConfig
+    database: Path,
+    manifest: pd.DataFrame,
+    origin: tuple[float, float, float],
+    cfg: ReconstructConfig,
+    rotations: dict[str, np.ndarray] | None = None,
 ) -> tuple[pycolmap.Reconstruction, dict]:
     """One known-pose mapping pass over the database's current two-view geometries."""
     db = pycolmap.Database.open(database)
@@ -549,7 +566,7 @@ def _map_known_poses(
     mapper = pycolmap.IncrementalMapper(cache)
     recon = pycolmap.Reconstruction()
     mapper.begin_reconstruction(recon)
-    gps = _initial_rig_poses(recon, manifest, origin, cfg.known_pose_height_m)
+    gps = _initial_rig_poses(recon, manifest, origin, cfg.known_pose_height_m, rotations)
     if len(gps) < 2:
         raise ValueError(
             f"{database}: known-pose mapping needs ≥ 2 frames with GPS and heading, found {len(gps)} "

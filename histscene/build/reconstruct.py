@@ -34,6 +34,7 @@ from histscene.build.rigs import (
     nearest_rotation,
     pano_groups,
     pano_pairs,
+    panorama_rotations,
     write_pano_rigs,
     yaw_from_rotation_homography,
 )
@@ -313,6 +314,72 @@ def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: in
     return out
 
 
+def homography_rotations(
+    database: Path, manifest: pd.DataFrame, *, min_inliers: int
+) -> tuple[dict[str, np.ndarray], dict]:
+    """cam_from_enu (3, 3) of panorama frames from the homographies between siblings (``rigs.panorama_rotations``).
+
+    Every same-panorama pair with at least ``min_inliers`` verified matches gets its homography refitted (RANSAC,
+    3 px); the rotation nearest to ``K_b⁻¹ H K_a`` at the cameras' focal priors is the pair's relative rotation
+    (left out when the singular values are more than 2 % apart). Per panorama these are averaged, the vertical is
+    the axis the frames turn about, and the panorama's yaw is fitted to the recorded headings: a frame whose
+    recorded heading is off, or that was cut at a pitch (montbenon-dev: 20° up, every frame), is placed where its
+    images say. Returns (rotations, diagnostics).
+    """
+    groups = pano_groups(manifest)
+    recorded = {
+        p: cam_from_enu_heading(h) for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True)
+        if np.isfinite(h)
+    }  # fmt: skip
+    edges: dict[str, dict[tuple[str, str], tuple[np.ndarray, int]]] = {}
+    db = pycolmap.Database.open(database)
+    try:
+        images = {im.image_id: im for im in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, geom in zip(pair_ids, geoms, strict=True):
+            i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+            a, b = images[i1], images[i2]
+            group = groups.get(a.name)
+            m = np.asarray(geom.inlier_matches)
+            if group is None or groups.get(b.name) != group or len(m) < min_inliers:
+                continue
+            h, inliers = pair_homography(db, a, b, m)
+            if h is None or inliers < min_inliers:
+                continue
+            k_a, k_b = _intrinsics(db.read_camera(a.camera_id)), _intrinsics(db.read_camera(b.camera_id))
+            b_from_a, spread = nearest_rotation(np.linalg.inv(k_b) @ h @ k_a)
+            if spread <= 1.02:
+                edges.setdefault(group, {})[(a.name, b.name)] = (b_from_a, inliers)
+    finally:
+        db.close()
+    out: dict[str, np.ndarray] = {}
+    pairs = dropped = 0
+    change: list[float] = []
+    elevation: list[float] = []
+    for group in sorted(edges):
+        rot, diag = panorama_rotations(edges[group], {p: r for p, r in recorded.items() if groups.get(p) == group})
+        out.update(rot)
+        pairs += diag["pairs"]
+        dropped += diag["pairs_dropped"]
+        change += diag["change_from_recorded_deg"]
+        elevation += diag["elevation_deg"]
+    summary = {
+        "frames": len(out),
+        "sibling_pairs": pairs,
+        "sibling_pairs_dropped": dropped,
+        "frames_without_recorded_heading": sum(1 for p in out if p not in recorded),
+        "change_from_recorded_heading_deg": (
+            {"median": float(np.median(change)), "max": float(np.max(change))} if change else None
+        ),
+        "elevation_deg": (  # of the frames' optical axes above the horizon (cut level: 0)
+            {"median": float(np.median(elevation)), "min": float(np.min(elevation)), "max": float(np.max(elevation))}
+            if elevation
+            else None
+        ),
+    }
+    return out, summary
+
+
 def _write_position_priors(database: Path, manifest: pd.DataFrame, origin, cfg: ReconstructConfig) -> int:
     """GPS positions (ENU metres, height = origin + ``prior_height_m``) as the mapper's position priors."""
     rows = manifest.set_index("path")
@@ -397,7 +464,7 @@ def _database_matches_images(database: Path, names: list[str]) -> bool:
     return matched
 
 
-def _map_incremental(database, layout, manifest, origin, cfg, rigs, n_priors, tmp: Path):
+def _map_incremental(database, layout, manifest, origin, cfg, rigs, n_priors, tmp: Path, rotations=None):
     """COLMAP's incremental mapper: (models by index, mapper preset used, None)."""
     log.info("reconstruct: incremental mapping")
     out = tmp / "models"
@@ -411,10 +478,13 @@ def _map_incremental(database, layout, manifest, origin, cfg, rigs, n_priors, tm
     return pycolmap.incremental_mapping(database, layout.dir, out, options=options), preset, None
 
 
-def _map_known_poses(database, layout, manifest, origin, cfg, rigs, n_priors, tmp: Path):
-    """Poses from GPS + heading, refined (known_poses.py): ({0: model}, "known_poses", diagnostics)."""
+def _map_known_poses(database, layout, manifest, origin, cfg, rigs, n_priors, tmp: Path, rotations=None):
+    """Poses from GPS + heading, refined (known_poses.py): ({0: model}, "known_poses", diagnostics).
+
+    ``rotations``: cam_from_enu of frames whose rotation is known better than from their recorded heading
+    (``homography_rotations``); a rig frame starts at its reference frame's."""
     log.info("reconstruct: known-pose mapping (GPS + headings)")
-    model, diag = reconstruct_known_poses(database, manifest, origin, cfg)
+    model, diag = reconstruct_known_poses(database, manifest, origin, cfg, rotations=rotations)
     return {0: model}, "known_poses", diag
 
 
@@ -490,12 +560,15 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         rigs = {}
         if (cfg.pano_rigs and method == "pano") or mapper == "known_poses":
             headings = missing_headings(tmp_db, manifest) if cfg.estimate_missing_headings else {}
-            rotations = {}
-            if cfg.rotations_from_best_sibling:
+            rotations, averaged = {}, None
+            if cfg.rotations_from_homographies:
+                rotations, averaged = homography_rotations(tmp_db, manifest, min_inliers=cfg.sibling_min_inliers)
+            elif cfg.rotations_from_best_sibling:
                 rotations = sibling_rotations(tmp_db, manifest, min_inliers=cfg.sibling_min_inliers)
-            rigs = write_pano_rigs(tmp_db, manifest, headings, rotations)
+            rigs = write_pano_rigs(tmp_db, manifest, headings, rotations, override_recorded=averaged is not None)
             rigs["headings_from_homographies"] = len(headings)
-            rigs["rotations_from_best_sibling"] = len(rotations)
+            rigs["rotations_from_best_sibling"] = len(rotations) if averaged is None else 0
+            rigs["rotations_from_homographies"] = averaged
             log.info(f"reconstruct: panoramas as camera rigs: {rigs}")
 
         t0 = time.perf_counter()
@@ -517,7 +590,9 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             times["learned_match_s"] = time.perf_counter() - t0
             cfg = dataclasses.replace(cfg, known_pose_guided_matching=False)  # SIFT descriptors: not in this database
         t0 = time.perf_counter()
-        models, preset, known = MAPPERS[mapper](map_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp))
+        models, preset, known = MAPPERS[mapper](
+            map_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp), rotations=rotations if rigs else {}
+        )
         times["map_s"] = time.perf_counter() - t0
         model = largest_model(models)
         if model is None or model.num_reg_images() < 2:

@@ -22,6 +22,7 @@ import json
 
 import numpy as np
 import pandas as pd
+from scipy.spatial.transform import Rotation
 
 
 def _extra(row) -> dict:
@@ -197,6 +198,116 @@ def nearest_rotation(m: np.ndarray) -> tuple[np.ndarray, float]:
     return r, float(sv[0] / sv[2]) if sv[2] > 0 else float("inf")
 
 
+def _angle_deg(r: np.ndarray) -> float:
+    """Rotation angle (degrees) of the rotation matrix ``r``."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
+
+
+def panorama_rotations(
+    edges: dict[tuple[str, str], tuple[np.ndarray, int]],
+    recorded: dict[str, np.ndarray],
+    *,
+    max_residual_deg: float = 3.0,
+    sweeps: int = 30,
+) -> tuple[dict[str, np.ndarray], dict]:
+    """cam_from_enu (3, 3) of the frames of one panorama, from the relative rotations of its sibling pairs.
+
+    ``edges``: (a, b) -> (b_from_a rotation (3, 3), weight: homography inliers); ``recorded``: frame ->
+    cam_from_enu of its recorded heading (level camera). The frames connected by edges are rotated relative
+    to each other by a maximum-weight spanning tree, then refined by weighted chordal averaging over every
+    edge (Gauss-Seidel sweeps, the tree's root fixed); an edge that disagrees with the result by more than
+    ``max_residual_deg`` is dropped and the component solved again. Each component with at least one recorded
+    frame is turned as a whole onto the recorded rotations (their chordal mean); components without one are
+    left out. Returns (rotations, diagnostics).
+    """
+    edges = dict(edges)
+    dropped = 0
+    while True:
+        nodes = sorted({n for e in edges for n in e})
+        adj: dict[str, list[tuple[str, np.ndarray, int]]] = {n: [] for n in nodes}
+        for (a, b), (r_ba, w) in edges.items():
+            adj[a].append((b, r_ba, w))  # x_b = r_ba x_a
+            adj[b].append((a, r_ba.T, w))
+        rel: dict[str, np.ndarray] = {}  # cam_from_root within each component
+        component: dict[str, str] = {}
+        for start in sorted(nodes, key=lambda n: (-sum(w for _, _, w in adj[n]), n)):
+            if start in rel:
+                continue
+            rel[start], component[start] = np.eye(3), start
+            frontier = [(w, start, b, r) for b, r, w in adj[start]]
+            while frontier:  # Prim: the heaviest edge out of the tree next
+                frontier.sort(key=lambda e: (e[0], e[2]))
+                w, a, b, r = frontier.pop()
+                if b in rel:
+                    continue
+                rel[b], component[b] = r @ rel[a], start
+                frontier += [(w2, b, c, r2) for c, r2, w2 in adj[b] if c not in rel]
+            for _ in range(sweeps):
+                for n in sorted(m for m in rel if component[m] == start and m != start):
+                    acc = sum(w * (r.T @ rel[m]) for m, r, w in adj[n])  # n_from_m = (m_from_n)ᵀ
+                    rel[n] = nearest_rotation(acc)[0]
+        bad = [e for e, (r_ba, _) in edges.items() if _angle_deg(r_ba @ rel[e[0]] @ rel[e[1]].T) > max_residual_deg]
+        if not bad:
+            break
+        worst = max(bad, key=lambda e: _angle_deg(edges[e][0] @ rel[e[0]] @ rel[e[1]].T))
+        del edges[worst]
+        dropped += 1
+    out: dict[str, np.ndarray] = {}
+    residual = [_angle_deg(r_ba @ rel[a] @ rel[b].T) for (a, b), (r_ba, _) in edges.items()]
+    pitch: list[float] = []
+    for root in sorted(set(component.values())):
+        members = [n for n in rel if component[n] == root]
+        known = [n for n in members if n in recorded]
+        if not known:
+            continue
+        g = _root_from_enu(rel, members, known, recorded)
+        out.update({n: rel[n] @ g for n in members})
+        # elevation of the optical axis (camera z) above the horizon, in degrees
+        pitch += [float(np.degrees(np.arcsin(np.clip(out[n][2, 2], -1, 1)))) for n in members]
+    change = [_angle_deg(out[n] @ recorded[n].T) for n in out if n in recorded]
+    diag = {
+        "pairs": len(edges),
+        "pairs_dropped": dropped,
+        "pair_residual_deg_max": round(max(residual), 3) if residual else 0.0,
+        "frames": len(out),
+        "change_from_recorded_deg": [round(c, 2) for c in change],
+        "elevation_deg": [round(p, 2) for p in pitch],
+    }
+    return out, diag
+
+
+def _root_from_enu(
+    rel: dict[str, np.ndarray], members: list[str], known: list[str], recorded: dict[str, np.ndarray]
+) -> np.ndarray:
+    """The rotation ``g`` (root camera from ENU) that puts a panorama's frames ``rel`` (cam_from_root) into ENU.
+
+    Frames cut from one panorama at several headings turn about the world's vertical, so the axis of their
+    relative rotations is the vertical in the root camera (whatever pitch the frames were cut at): ``g`` maps
+    ENU up onto it, and its yaw is the least-squares fit to the recorded headings. With no such axis (all frames
+    at about one heading) it is the chordal mean of ``rel[n]ᵀ recorded[n]``.
+    """
+    axes = []
+    for n in members:
+        rv = Rotation.from_matrix(rel[n]).as_rotvec()  # cam_n_from_root: its axis in root-camera coordinates
+        angle = np.linalg.norm(rv)
+        if angle > np.radians(20):
+            axes.append(rv / angle * np.sin(angle / 2))
+    mean = nearest_rotation(sum(rel[n].T @ recorded[n] for n in known))[0]
+    if len(axes) < 2:
+        return mean
+    ref_up = mean @ np.array([0.0, 0.0, 1.0])  # ENU up in the root camera by the recorded headings (level)
+    up = sum(a if a @ ref_up >= 0 else -a for a in axes)
+    up /= np.linalg.norm(up)
+    # g0: any rotation with g0 @ e_up = up; then g = g0 @ R_z(psi), psi fitted to the recorded rotations
+    x = np.cross([0.0, 1.0, 0.0] if abs(up[1]) < 0.9 else [1.0, 0.0, 0.0], up)
+    x /= np.linalg.norm(x)
+    g0 = np.stack([x, np.cross(up, x), up], axis=1)  # columns: ENU x, y, z in root-camera coordinates
+    a = sum(recorded[n].T @ rel[n] @ g0 for n in known)
+    psi = np.arctan2(a[0, 1] - a[1, 0], a[0, 0] + a[1, 1])
+    c, s = np.cos(psi), np.sin(psi)
+    return g0 @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def yaw_from_rotation_homography(h: np.ndarray, focal_px: float, width: int, height: int) -> float:
     """Heading change (degrees, clockwise seen from above) from image 1 to image 2 of a pure-rotation pair.
 
@@ -215,15 +326,17 @@ def write_pano_rigs(
     manifest: pd.DataFrame,
     headings: dict[str, float] | None = None,
     rotations: dict[str, np.ndarray] | None = None,
+    *,
+    override_recorded: bool = False,
 ) -> dict:
     """Model each panorama as a camera rig: its frames share the rig's pose (one centre), each is a sensor
-    whose rotation from the rig follows its heading (``compass_deg``; level cameras assumed).
+    whose rotation from the rig follows its heading (``compass_deg``; level cameras assumed) or ``rotations``.
 
     Replaces the database's rigs and frames: one rig + one frame per panorama group of ≥ 2 frames with known
     headings (reference sensor: the first frame); every other image keeps a trivial rig of its own. Returns
     diagnostics (counts). ``headings``: path -> heading (degrees) for frames whose manifest heading is missing;
     ``rotations``: path -> cam_from_enu (3, 3) for frames whose rotation is known in full (they override a
-    missing heading, never a recorded one).
+    missing heading, and a recorded one only with ``override_recorded``).
     """
     import pycolmap  # local: rigs.py's pure functions do not need it
 
@@ -235,7 +348,9 @@ def write_pano_rigs(
         if not np.isfinite(heading.get(path, np.nan)):
             heading[path] = value
     rotation = {p: cam_from_enu_heading(h) for p, h in heading.items() if h is not None and np.isfinite(h)}
-    rotation.update({p: np.asarray(r, float) for p, r in (rotations or {}).items() if p not in recorded})
+    rotation.update(
+        {p: np.asarray(r, float) for p, r in (rotations or {}).items() if override_recorded or p not in recorded}
+    )
     db = pycolmap.Database.open(database)
     try:
         images = sorted(db.read_all_images(), key=lambda im: im.name)
