@@ -109,6 +109,52 @@ def across_builds(results: dict, frames: dict[str, dict[str, Pose]]) -> dict:
     return out
 
 
+def model_geometry(layout: SceneLayout) -> dict:
+    """Ground (2nd percentile of point heights) and camera heights, and the frames' optical-axis elevation."""
+    import pycolmap
+
+    recon = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    z = np.array([p.xyz[2] for p in recon.points3D.values()])
+    posed = [im for im in recon.images.values() if im.has_pose]
+    centres = np.array([im.projection_center()[2] for im in posed])
+    elevation = [
+        float(np.degrees(np.arcsin(np.clip(np.asarray(im.cam_from_world().rotation.matrix())[2, 2], -1, 1))))
+        for im in posed
+    ]
+    return {
+        "ground_height_m": round(float(np.percentile(z, 2)), 2) if len(z) else None,
+        "frame_height_median_m": round(float(np.median(centres)), 2) if len(centres) else None,
+        "frame_elevation_deg": {
+            "median": round(float(np.median(elevation)), 2),
+            "p10": round(float(np.percentile(elevation, 10)), 2),
+            "p90": round(float(np.percentile(elevation, 90)), 2),
+        }
+        if elevation
+        else None,
+    }
+
+
+def pose_figures(records: list[dict]) -> dict:
+    """Medians over PnP poses: inliers, inlier ratio, RMSE (px), centre / rotation σ, and the lens (focal length
+    over the image's long side, and the horizontal field of view it implies, degrees)."""
+
+    def med(key, fn=lambda r, v: v):
+        vals = [fn(r, r[key]) for r in records if r.get(key) is not None and np.isfinite(r[key])]
+        return round(float(np.median(vals)), 3) if vals else None
+
+    return {
+        "count": len(records),
+        "inliers": med("num_inliers"),
+        "inlier_ratio": med("inlier_ratio"),
+        "rmse_px": med("reproj_rmse_px"),
+        "centre_std_m": med("centre_std_m"),
+        "rotation_std_deg": med("rotation_std_deg"),
+        "focal_over_long_side": med("focal_px", lambda r, f: f / max(r["width"], r["height"])),
+        "horizontal_fov_deg": med("focal_px", lambda r, f: float(np.degrees(2 * np.arctan(r["width"] / (2 * f))))),
+        "centre_std_at_most_1m": sum(1 for r in records if (r.get("centre_std_m") or np.inf) <= 1.0),
+    }
+
+
 def summarise(scene_dir: Path) -> dict:
     layout = SceneLayout(scene_dir)
     recon = read_json(layout.reconstruct_report)
@@ -144,6 +190,9 @@ def summarise(scene_dir: Path) -> dict:
             .get("centres_final", {})
             .get("displacement_from_gps_m"),
         },
+        # what the model says about its own geometry: where its ground lies against its cameras (ENU metres), and
+        # how far above the horizon its frames look (degrees; the rig rotations, REGISTRATION.md §1.1)
+        "geometry_enu": model_geometry(layout),
         "alignment_enu": {
             "metric": align.get("metric"),
             "inliers": align.get("inliers"),
@@ -161,6 +210,8 @@ def summarise(scene_dir: Path) -> dict:
             "median_inliers_refused": med(ref, "num_inliers"),
             "median_rmse_px_registered": med(reg, "reproj_rmse_px"),
             "median_rmse_px_refused": med(ref, "reproj_rmse_px"),
+            # every pose PnP found (registered or refused): its support, precision and lens
+            "poses_with_30_or_more_inliers": pose_figures([r for r in records if (r.get("num_inliers") or 0) >= 30]),
             "photos_with_30_or_more_inliers": sum(1 for r in records if (r.get("num_inliers") or 0) >= 30),
             "max_inliers": max((r.get("num_inliers") or 0 for r in records), default=0),
             "refusal_reasons": reasons(records),

@@ -215,7 +215,15 @@ def verified_match(matcher, a: Features, b: Features, max_error_px: float) -> tu
     m = matcher.match(a, b)
     if len(m) < 8:
         return len(m), m[:0]
-    _, inl = cv2.findFundamentalMat(a.kp[m[:, 0]], b.kp[m[:, 1]], cv2.USAC_MAGSAC, max_error_px, 0.999, 10000)
+    pa, pb = a.kp[m[:, 0]], b.kp[m[:, 1]]
+    try:
+        _, inl = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, max_error_px, 0.999, 10000)
+    except cv2.error as exc:  # OpenCV's USAC can fail on near-degenerate sets ("!model.empty()"): plain RANSAC
+        log.debug(f"MAGSAC failed on {len(m)} matches ({exc}); fundamental matrix by RANSAC instead")
+        try:
+            _, inl = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, max_error_px, 0.999, 10000)
+        except cv2.error:
+            inl = None
     return len(m), (m[inl.ravel().astype(bool)] if inl is not None else m[:0])
 
 
