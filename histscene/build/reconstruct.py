@@ -557,10 +557,10 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         if cfg.focal_from_panoramas and panoramic:
             pano_focal = _panorama_focal_priors(tmp_db, manifest)
             log.info(f"reconstruct: focal self-calibration from panoramas: {pano_focal}")
-        rigs = {}
+        rigs, rotations = {}, {}
         if (cfg.pano_rigs and method == "pano") or mapper == "known_poses":
             headings = missing_headings(tmp_db, manifest) if cfg.estimate_missing_headings else {}
-            rotations, averaged = {}, None
+            averaged = None
             if cfg.rotations_from_homographies:
                 rotations, averaged = homography_rotations(tmp_db, manifest, min_inliers=cfg.sibling_min_inliers)
             elif cfg.rotations_from_best_sibling:
@@ -591,7 +591,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             cfg = dataclasses.replace(cfg, known_pose_guided_matching=False)  # SIFT descriptors: not in this database
         t0 = time.perf_counter()
         models, preset, known = MAPPERS[mapper](
-            map_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp), rotations=rotations if rigs else {}
+            map_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp), rotations=rotations
         )
         times["map_s"] = time.perf_counter() - t0
         model = largest_model(models)

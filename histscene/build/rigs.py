@@ -24,6 +24,8 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
+from histscene.geometry import rotation_angle_deg
+
 
 def _extra(row) -> dict:
     """A manifest row's ``extra`` JSON object ({} when absent or malformed)."""
@@ -198,11 +200,6 @@ def nearest_rotation(m: np.ndarray) -> tuple[np.ndarray, float]:
     return r, float(sv[0] / sv[2]) if sv[2] > 0 else float("inf")
 
 
-def _angle_deg(r: np.ndarray) -> float:
-    """Rotation angle (degrees) of the rotation matrix ``r``."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
-
-
 def panorama_rotations(
     edges: dict[tuple[str, str], tuple[np.ndarray, int]],
     recorded: dict[str, np.ndarray],
@@ -215,10 +212,11 @@ def panorama_rotations(
     ``edges``: (a, b) -> (b_from_a rotation (3, 3), weight: homography inliers); ``recorded``: frame ->
     cam_from_enu of its recorded heading (level camera). The frames connected by edges are rotated relative
     to each other by a maximum-weight spanning tree, then refined by weighted chordal averaging over every
-    edge (Gauss-Seidel sweeps, the tree's root fixed); an edge that disagrees with the result by more than
-    ``max_residual_deg`` is dropped and the component solved again. Each component with at least one recorded
-    frame is turned as a whole onto the recorded rotations (their chordal mean); components without one are
-    left out. Returns (rotations, diagnostics).
+    edge (Gauss-Seidel sweeps, the tree's root fixed); while an edge disagrees with the result by more than
+    ``max_residual_deg``, the worst is dropped and the frames solved again. Each component with at least one
+    recorded frame is put into ENU as a whole (``_root_from_enu``: the vertical from the axis its frames turn
+    about, the yaw from the recorded headings); components without one are left out. Returns (rotations,
+    diagnostics).
     """
     edges = dict(edges)
     dropped = 0
@@ -246,14 +244,13 @@ def panorama_rotations(
                 for n in sorted(m for m in rel if component[m] == start and m != start):
                     acc = sum(w * (r.T @ rel[m]) for m, r, w in adj[n])  # n_from_m = (m_from_n)ᵀ
                     rel[n] = nearest_rotation(acc)[0]
-        bad = [e for e, (r_ba, _) in edges.items() if _angle_deg(r_ba @ rel[e[0]] @ rel[e[1]].T) > max_residual_deg]
-        if not bad:
+        residual = {e: float(rotation_angle_deg(r_ba @ rel[e[0]], rel[e[1]])) for e, (r_ba, _) in edges.items()}
+        worst = max(residual, key=residual.get, default=None)
+        if worst is None or residual[worst] <= max_residual_deg:
             break
-        worst = max(bad, key=lambda e: _angle_deg(edges[e][0] @ rel[e[0]] @ rel[e[1]].T))
         del edges[worst]
         dropped += 1
     out: dict[str, np.ndarray] = {}
-    residual = [_angle_deg(r_ba @ rel[a] @ rel[b].T) for (a, b), (r_ba, _) in edges.items()]
     pitch: list[float] = []
     for root in sorted(set(component.values())):
         members = [n for n in rel if component[n] == root]
@@ -264,11 +261,11 @@ def panorama_rotations(
         out.update({n: rel[n] @ g for n in members})
         # elevation of the optical axis (camera z) above the horizon, in degrees
         pitch += [float(np.degrees(np.arcsin(np.clip(out[n][2, 2], -1, 1)))) for n in members]
-    change = [_angle_deg(out[n] @ recorded[n].T) for n in out if n in recorded]
+    change = [float(rotation_angle_deg(out[n], recorded[n])) for n in out if n in recorded]
     diag = {
         "pairs": len(edges),
         "pairs_dropped": dropped,
-        "pair_residual_deg_max": round(max(residual), 3) if residual else 0.0,
+        "pair_residual_deg_max": round(max(residual.values(), default=0.0), 3),
         "frames": len(out),
         "change_from_recorded_deg": [round(c, 2) for c in change],
         "elevation_deg": [round(p, 2) for p in pitch],
