@@ -142,7 +142,7 @@ class RegisterConfig:
     guided_min_inliers: int = 12  # guided matching starts from a PnP pose with at least this many inliers
     min_inliers: int = 30  # acceptance rule: absolute minimum of PnP inliers
     min_inlier_ratio: float = 0.2  # acceptance rule: inliers / 2D-3D correspondences
-    max_rmse_px: float = 3.0  # acceptance rule: reprojection RMSE of the inliers
+    max_rmse_px: float = 3.0  # acceptance rule: inliers' reprojection RMSE, px of the image the features came from
     refine_principal_point: bool = True  # archival prints are cropped: refine f, cx, cy with the pose (refine.py)
     pp_prior_frac: float = 0.05  # one-sigma prior of the principal point around the centre, × image size
     max_centre_std_m: float = 1.0  # acceptance rule: camera-centre standard deviation from the refinement (metric)

@@ -180,6 +180,25 @@ def test_acceptance_rule_refuses_each_failure_reason():
     assert any("above the ground" in r for r in acceptance(bad, cfg, metric=True, ground_z=0.0))
 
 
+def test_the_rmse_bound_is_in_the_pixels_the_features_were_detected_in():
+    """A scan stored at 2048 px whose features were detected at 1024 px is judged like the same scan at 1024 px."""
+    from histscene.build.register import feature_scale
+
+    cfg = RegisterConfig()
+    level = _look(np.array([0.0, 0, 1.6]), np.array([0.0, 10, 1.6]))
+    pose = {"qvec_wxyz": level.qvec_wxyz.tolist(), "tvec": level.translation.tolist()}
+    assert feature_scale(2048, 1536, 1024) == 2.0 and feature_scale(640, 480, 1024) == 1.0
+    small = _rec(**pose, reproj_rmse_px=2.5, focal_px=800.0, width=1024, height=768)
+    large = _rec(**pose, reproj_rmse_px=5.0, focal_px=1600.0, width=2048, height=1536, feature_scale=2.0)
+    assert acceptance(small, cfg, metric=True, ground_z=0.0) == []
+    assert acceptance(large, cfg, metric=True, ground_z=0.0) == []
+    # without the scale (features detected at full resolution) 5 px is over the 3 px bound
+    reasons = acceptance({**large, "feature_scale": 1.0}, cfg, metric=True, ground_z=0.0)
+    assert len(reasons) == 1 and "RMSE" in reasons[0]
+    reasons = acceptance({**large, "reproj_rmse_px": 7.0}, cfg, metric=True, ground_z=0.0)
+    assert len(reasons) == 1 and "3.50 px at the features' scale" in reasons[0]
+
+
 def _facade_index(rng, n: int):
     """A model of n points on a facade with relief (y ~ 20 m), observed by two frames with noisy descriptors."""
     pts = np.c_[rng.uniform(-10, 10, n), 20.0 + rng.uniform(-3, 3, n), rng.uniform(0, 12, n)]

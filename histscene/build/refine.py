@@ -70,13 +70,15 @@ def refine_pose_intrinsics(
     refined = Pose(rot, p[3:6].copy())
     res = np.linalg.norm((_project(p, pose.rotation, pts3d) - pts2d), axis=1)
 
-    # Gauss-Newton covariance, scaled by the robust residual variance of the inliers
+    # Gauss-Newton covariance: the reprojection rows scaled by the robust residual variance of the inliers (px²),
+    # the principal-point prior rows as they are (already in units of their own sigma)
     jac = sol.jac
-    dof = max(2 * len(pts2d) - 9, 1)
+    n = 2 * len(pts2d)
+    dof = max(n - 9, 1)
     inl = res < 3 * loss_scale_px
     s2 = float((res[inl] ** 2).sum() / max(2 * inl.sum() - 9, 1)) if inl.any() else float((res**2).sum() / dof)
     try:
-        cov = np.linalg.inv(jac.T @ jac) * max(s2, 1e-6)
+        cov = np.linalg.inv(jac[:n].T @ jac[:n] / max(s2, 1e-6) + jac[n:].T @ jac[n:])
     except np.linalg.LinAlgError:
         cov = np.full((9, 9), np.inf)
 

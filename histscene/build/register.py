@@ -391,15 +391,27 @@ def _reprojection(pose: Pose, f: float, cx: float, cy: float, pts3d: np.ndarray,
     return np.where(z > 1e-9, err, np.inf)
 
 
+def feature_scale(width: int, height: int, detected_side: int) -> float:
+    """Photo pixels per pixel of the downscaled copy its features were detected in (long side ``detected_side``)."""
+    return max(1.0, max(width, height) / detected_side)
+
+
 def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: float) -> list[str]:
-    """The reasons a PnP result is refused (empty: accepted)."""
+    """The reasons a PnP result is refused (empty: accepted).
+
+    The RMSE bound is in the pixels the features were detected in (``result["feature_scale"]`` photo pixels
+    each), so that a scan stored at a higher resolution than the detector uses is judged like the same scan
+    stored at that resolution.
+    """
     reasons = []
     if result["num_inliers"] < cfg.min_inliers:
         reasons.append(f"{result['num_inliers']} inliers < {cfg.min_inliers}")
     if result["inlier_ratio"] < cfg.min_inlier_ratio:
         reasons.append(f"inlier ratio {result['inlier_ratio']:.2f} < {cfg.min_inlier_ratio}")
-    if result["reproj_rmse_px"] > cfg.max_rmse_px:
-        reasons.append(f"reprojection RMSE {result['reproj_rmse_px']:.2f} px > {cfg.max_rmse_px}")
+    scale = result.get("feature_scale", 1.0)
+    if result["reproj_rmse_px"] / scale > cfg.max_rmse_px:
+        at = f" ({result['reproj_rmse_px'] / scale:.2f} px at the features' scale, 1/{scale:.2f})" if scale > 1 else ""
+        reasons.append(f"reprojection RMSE {result['reproj_rmse_px']:.2f} px{at} > {cfg.max_rmse_px}")
     rel_f = result["focal_px"] / max(result["width"], result["height"])
     if not 0.3 <= rel_f <= 10:
         reasons.append(f"focal length {result['focal_px']:.0f} px is {rel_f:.2f}× the image size")
@@ -488,6 +500,7 @@ def register_image(
         (w, h), (kp, desc) = size, features
     ratio = 0.8 if cfg.naive else cfg.ratio_test
     rec: dict = {"width": w, "height": h, "status": "failed"}
+    rec["feature_scale"] = feature_scale(w, h, 1024 if cfg.naive else cfg.max_image_size)
     rec["num_features"] = len(kp)
     if keep is not None:
         keep.update(kp=kp, desc=desc)
@@ -698,7 +711,7 @@ def propagate(
             arr = np.array(sorted(pairs))
             rec = {
                 k: records[target][k]
-                for k in ("width", "height", "num_features", "num_matches")
+                for k in ("width", "height", "feature_scale", "num_features", "num_matches")
                 if k in records[target]
             }
             rec["status"] = "failed"
@@ -799,6 +812,7 @@ def register_learned(
     h, w = rgb.shape[:2]
     query = matcher.extract(rgb, cfg.learned_max_side)
     rec: dict = {"width": w, "height": h, "status": "failed", "num_features": len(query.kp)}
+    rec["feature_scale"] = feature_scale(w, h, cfg.learned_max_side)
     rec["extract_seconds"] = time.perf_counter() - t0
     if len(query.kp) == 0:
         rec["failure_reason"] = "no ALIKED keypoints (blank or featureless image)"
