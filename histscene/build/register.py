@@ -435,12 +435,17 @@ def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: flo
     return reasons
 
 
+def sift_max_side(cfg: RegisterConfig) -> int:
+    """Long side (px) of the copy a historic photo's SIFT features are detected in."""
+    return 1024 if cfg.naive else cfg.max_image_size
+
+
 def historic_features(grey: np.ndarray, cfg: RegisterConfig) -> tuple[np.ndarray, np.ndarray]:
     """A historic photo's SIFT features as the register stage extracts them: (kp (N, 2) px, desc (N, 128))."""
     sift_keys = ("upright", "domain_size_pooling", "estimate_affine_shape")
     return extract_sift(
         preprocess(grey, cfg),
-        max_image_size=1024 if cfg.naive else cfg.max_image_size,
+        max_image_size=sift_max_side(cfg),
         max_num_features=4096 if cfg.naive else cfg.max_num_features,
         border_frac=0.0 if cfg.naive else cfg.border_frac,
         **({} if cfg.naive else {k: getattr(cfg, k) for k in sift_keys}),
@@ -500,7 +505,7 @@ def register_image(
         (w, h), (kp, desc) = size, features
     ratio = 0.8 if cfg.naive else cfg.ratio_test
     rec: dict = {"width": w, "height": h, "status": "failed"}
-    rec["feature_scale"] = feature_scale(w, h, 1024 if cfg.naive else cfg.max_image_size)
+    rec["feature_scale"] = feature_scale(w, h, sift_max_side(cfg))
     rec["num_features"] = len(kp)
     if keep is not None:
         keep.update(kp=kp, desc=desc)
