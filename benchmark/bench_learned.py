@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from histscene.config import load_config
-from histscene.geometry import Pose
+from histscene.geometry import Pose, rotation_angle_deg
 from histscene.layout import SceneLayout, read_json, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -54,10 +54,6 @@ def pose_summary(record: dict) -> dict:
         "inliers": record["num_inliers"],
         "rmse_px": round(record["reproj_rmse_px"], 2),
     }
-
-
-def _angle_deg(r: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
 
 
 def frame_poses(layout: SceneLayout) -> dict[str, Pose]:
@@ -92,7 +88,7 @@ def across_builds(results: dict, frames: dict[str, dict[str, Pose]]) -> dict:
                 entry = {
                     "enu": {
                         "centre_distance_m": round(float(np.linalg.norm(pa.centre - pb.centre)), 2),
-                        "rotation_deg": round(_angle_deg(pa.rotation @ pb.rotation.T), 2),
+                        "rotation_deg": round(float(rotation_angle_deg(pa.rotation, pb.rotation)), 2),
                     }
                 }
                 if common:
@@ -103,7 +99,7 @@ def across_builds(results: dict, frames: dict[str, dict[str, Pose]]) -> dict:
                     entry["relative_to_frame"] = {
                         "frame": f,
                         "centre_distance_m": round(float(np.linalg.norm(ca - cb)), 2),
-                        "rotation_deg": round(_angle_deg(ra.T @ rb), 2),
+                        "rotation_deg": round(float(rotation_angle_deg(ra, rb)), 2),
                     }
                 out[f"{image} {a} vs {b}"] = entry
     return out

@@ -12,11 +12,11 @@ from scipy.spatial.transform import Rotation
 from histscene.build.reconstruct import extraction_options, homography_rotations
 from histscene.build.rigs import cam_from_enu_heading, panorama_rotations
 from histscene.demo import build_scene, render_view
-from histscene.geometry import Pose
+from histscene.geometry import Pose, rotation_angle_deg
 
 
-def _deg(r: np.ndarray) -> float:
-    return float(np.degrees(Rotation.from_matrix(r).magnitude()))
+def _angle(r: np.ndarray) -> float:
+    return float(rotation_angle_deg(np.eye(3), r))
 
 
 def _pitched(heading_deg: float, pitch_deg: float) -> np.ndarray:
@@ -40,7 +40,7 @@ def test_pitched_frames_are_recovered_with_their_pitch_and_the_recorded_yaw():
     pairs = [(f"f{i}", f"f{(i + d) % 8}") for i in range(8) for d in (1, 2)]
     rot, diag = panorama_rotations(_edges(truth, pairs, rng), recorded)
     assert set(rot) == set(truth)
-    assert max(_deg(rot[n] @ truth[n].T) for n in truth) < 0.5
+    assert max(_angle(rot[n] @ truth[n].T) for n in truth) < 0.5
     assert np.allclose(diag["elevation_deg"], 20.0, atol=0.5)
     # the level rotations of the headings are 20° off every frame
     assert min(diag["change_from_recorded_deg"]) > 19.0
@@ -54,9 +54,9 @@ def test_a_frame_whose_recorded_heading_is_wrong_is_placed_where_its_homographie
     recorded["f2"] = cam_from_enu_heading(135.0)  # 15° off
     pairs = [(f"f{i}", f"f{(i + 1) % 6}") for i in range(6)]
     rot, diag = panorama_rotations(_edges(truth, pairs, rng), recorded)
-    assert _deg(rot["f2"] @ truth["f2"].T) < 3.5  # the 15° error spread over six frames as one yaw
+    assert _angle(rot["f2"] @ truth["f2"].T) < 3.5  # the 15° error spread over six frames as one yaw
     rel = rot["f2"] @ rot["f1"].T
-    assert _deg(rel @ (truth["f2"] @ truth["f1"].T).T) < 0.3
+    assert _angle(rel @ (truth["f2"] @ truth["f1"].T).T) < 0.3
     assert abs(diag["elevation_deg"][0]) < 0.5
 
 
@@ -73,7 +73,7 @@ def test_a_disagreeing_pair_is_dropped_and_a_component_without_recorded_heading_
     rot, diag = panorama_rotations(edges, recorded)
     assert diag["pairs_dropped"] == 1 and diag["pair_residual_deg_max"] < 0.5
     assert set(rot) == {"f0", "f1", "f2", "f3"}
-    assert max(_deg(rot[n] @ truth[n].T) for n in rot) < 0.5
+    assert max(_angle(rot[n] @ truth[n].T) for n in rot) < 0.5
 
 
 def test_rendered_pitched_panorama_frames_give_their_pitch_through_the_database(tmp_path):
@@ -105,5 +105,5 @@ def test_rendered_pitched_panorama_frames_give_their_pitch_through_the_database(
     pycolmap.match_exhaustive(db)
     rot, summary = homography_rotations(db, manifest, min_inliers=30)
     assert summary["frames"] == 3 and summary["sibling_pairs"] >= 2
-    assert max(_deg(rot[n] @ truth[n].T) for n in truth) < 1.0
+    assert max(_angle(rot[n] @ truth[n].T) for n in truth) < 1.0
     assert abs(summary["elevation_deg"]["median"] - 20.0) < 1.0

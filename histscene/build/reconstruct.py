@@ -272,6 +272,21 @@ def _intrinsics(camera: pycolmap.Camera) -> np.ndarray:
     return np.array([[f, 0, camera.width / 2], [0, f, camera.height / 2], [0, 0, 1.0]])
 
 
+def pair_rotation(db: pycolmap.Database, image_a, image_b, matches: np.ndarray, *, min_inliers: int):
+    """``b_from_a`` (3, 3) of a pure-rotation pair and its homography inliers, or None.
+
+    The homography is refitted on the pair's matches (``pair_homography``); the rotation is the one nearest to
+    ``K_b⁻¹ H K_a`` at the cameras' focal priors. None with fewer than ``min_inliers`` inliers or when the
+    singular values are more than 2 % apart (not a rotation at these focal lengths).
+    """
+    h, inliers = pair_homography(db, image_a, image_b, matches)
+    if h is None or inliers < min_inliers:
+        return None
+    k_a, k_b = _intrinsics(db.read_camera(image_a.camera_id)), _intrinsics(db.read_camera(image_b.camera_id))
+    b_from_a, spread = nearest_rotation(np.linalg.inv(k_b) @ h @ k_a)
+    return None if spread > 1.02 else (b_from_a, inliers)
+
+
 def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: int) -> dict[str, np.ndarray]:
     """cam_from_enu (3, 3) of frames without a numeric heading, from their best same-panorama sibling.
 
@@ -300,15 +315,9 @@ def sibling_rotations(database: Path, manifest: pd.DataFrame, *, min_inliers: in
             if best is None:
                 continue
             sib, m = best
-            b = images[sib]
-            h, inliers = pair_homography(db, a, b, m)
-            if h is None or inliers < min_inliers:
-                continue
-            k_a, k_b = _intrinsics(db.read_camera(a.camera_id)), _intrinsics(db.read_camera(b.camera_id))
-            sib_from_frame, spread = nearest_rotation(np.linalg.inv(k_b) @ h @ k_a)
-            if spread > 1.02:
-                continue
-            out[path] = sib_from_frame.T @ cam_from_enu_heading(known[sib])
+            found = pair_rotation(db, a, images[sib], m, min_inliers=min_inliers)
+            if found is not None:
+                out[path] = found[0].T @ cam_from_enu_heading(known[sib])  # found[0]: sibling_from_frame
     finally:
         db.close()
     return out
@@ -343,13 +352,9 @@ def homography_rotations(
             m = np.asarray(geom.inlier_matches)
             if group is None or groups.get(b.name) != group or len(m) < min_inliers:
                 continue
-            h, inliers = pair_homography(db, a, b, m)
-            if h is None or inliers < min_inliers:
-                continue
-            k_a, k_b = _intrinsics(db.read_camera(a.camera_id)), _intrinsics(db.read_camera(b.camera_id))
-            b_from_a, spread = nearest_rotation(np.linalg.inv(k_b) @ h @ k_a)
-            if spread <= 1.02:
-                edges.setdefault(group, {})[(a.name, b.name)] = (b_from_a, inliers)
+            found = pair_rotation(db, a, b, m, min_inliers=min_inliers)
+            if found is not None:
+                edges.setdefault(group, {})[(a.name, b.name)] = found
     finally:
         db.close()
     out: dict[str, np.ndarray] = {}
