@@ -201,7 +201,7 @@ def main() -> None:
     ap.add_argument("--sift", type=Path, help="scene folder built with the defaults (SIFT)")
     ap.add_argument("--learned", type=Path, help="scene folder built with --features aliked-lightglue")
     args = ap.parse_args()
-    result: dict = {"sift_build": str(args.sift) if args.sift else None, "learned_build": str(args.learned)}
+    result: dict = {"sift_build": args.sift and str(args.sift), "learned_build": args.learned and str(args.learned)}
     if args.sift is not None:
         result["panoramas_left_out_of_the_sift_model"] = left_out_panoramas(args.sift, args.learned)
     if args.learned is not None:
