@@ -175,6 +175,9 @@ def test_acceptance_rule_refuses_each_failure_reason():
     for word, change in cases.items():
         reasons = acceptance({**good, **change}, cfg, metric=True, ground_z=0.0)
         assert len(reasons) == 1 and word in reasons[0], (word, reasons)
+    # a distant view's centre σ is also given relative to its distance, so a reader sees why it is uncertain
+    reasons = acceptance({**good, "centre_std_m": 2.0, "distance_m": 80.0}, cfg, metric=True, ground_z=0.0)
+    assert reasons == ["camera centre uncertain (σ 2.00 m, 2.5 % of its 80 m distance > 1.0 m)"]
     below = _look(np.array([0.0, 0, -20.0]), np.array([0.0, 10, -20.0]))
     bad = {**good, "qvec_wxyz": below.qvec_wxyz.tolist(), "tvec": below.translation.tolist()}
     assert any("above the ground" in r for r in acceptance(bad, cfg, metric=True, ground_z=0.0))

@@ -424,7 +424,9 @@ def acceptance(result: dict, cfg: RegisterConfig, *, metric: bool, ground_z: flo
     if result.get("rotation_std_deg", 0) > cfg.max_rotation_std_deg:
         reasons.append(f"rotation uncertain (σ {result['rotation_std_deg']:.2f}° > {cfg.max_rotation_std_deg}°)")
     if metric and result.get("centre_std_m", 0) > cfg.max_centre_std_m:
-        reasons.append(f"camera centre uncertain (σ {result['centre_std_m']:.2f} m > {cfg.max_centre_std_m} m)")
+        d = result.get("distance_m", np.nan)
+        of = f", {100 * result['centre_std_m'] / d:.1f} % of its {d:.0f} m distance" if d > 0 else ""
+        reasons.append(f"camera centre uncertain (σ {result['centre_std_m']:.2f} m{of} > {cfg.max_centre_std_m} m)")
     if metric:
         height = pose.centre[2] - ground_z
         if not cfg.min_height_m <= height <= cfg.max_height_m:
@@ -654,6 +656,7 @@ def solve_pose(
             "rotation_std_deg": rot_std,
             "focal_std_px": focal_std,
             "depth_spread": spread,
+            "distance_m": float(np.median(depth)) if len(depth) else float("nan"),  # to the inliers, along the axis
         }
     )
     reasons = acceptance(rec, cfg, metric=metric, ground_z=ground_z)
