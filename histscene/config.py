@@ -73,8 +73,9 @@ class ReconstructConfig:
     exhaustive_max_images: int = 40  # 'auto' goes exhaustive up to this many images (n²/2 pairs; see benchmark/)
     spatial_neighbours: int = 20  # GPS neighbours per image for spatial pairing
     spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart
-    num_threads: int = -1  # -1: all cores
-    seed: int = 0  # COLMAP random seed, for deterministic mapping
+    num_threads: int = -1  # SIFT extraction and matching (-1: all cores); the same results with any number
+    map_threads: int = 1  # mapping + bundle adjustment; more is faster on big scenes, but then runs differ slightly
+    seed: int = 0  # COLMAP random seed (mapping, and the matches' geometric verification): runs repeat exactly
     camera_model: str = "SIMPLE_RADIAL"  # per-image camera model for contemporary images
     mapper: str = "auto"  # auto | incremental | known_poses (GPS + heading poses refined; auto: pano ids + headings)
     reuse_matches: bool = False  # keep a matched sfm/database.db of the same images (skip extraction/matching)

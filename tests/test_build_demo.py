@@ -2,9 +2,11 @@
 
 import json
 import shutil
+import sqlite3
 
 import numpy as np
 import pandas as pd
+import pycolmap
 import pytest
 
 from baselines.registry import BASELINES, run_baseline
@@ -114,6 +116,62 @@ def test_interrupted_registration_resumes(tiny, tmp_path, monkeypatch):
     assert len(pd.read_parquet(layout.registration)) == 8
     resumed = pd.read_parquet(layout.registration).drop(columns="seconds")
     pd.testing.assert_frame_equal(resumed, pd.read_parquet(tiny.registration).drop(columns="seconds"))
+
+
+def _database_rows(path) -> dict:
+    con = sqlite3.connect(path)
+    try:
+        return {
+            "images": con.execute("SELECT image_id, name FROM images ORDER BY image_id").fetchall(),
+            "keypoints": con.execute("SELECT image_id, data FROM keypoints ORDER BY image_id").fetchall(),
+            "geometries": con.execute(
+                "SELECT pair_id, rows, data, F FROM two_view_geometries ORDER BY pair_id"
+            ).fetchall(),
+        }
+    finally:
+        con.close()
+
+
+def test_reconstruction_repeats_exactly(tiny, tmp_path):
+    """Extracted, matched and mapped again from the images: the same database and the same model."""
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    assert not cfg.build.reconstruct.reuse_matches
+    build(cfg, layout, stages=BUILD_STAGES, only=["reconstruct"], overwrite=True)
+    first, again = _database_rows(tiny.database), _database_rows(layout.database)
+    names = pd.read_parquet(tiny.manifest("contemporary"))["path"].tolist()
+    assert [name for _, name in first["images"]] == names  # image ids follow the manifest, not the threads
+    for table in first:
+        assert first[table] == again[table], table
+    a, b = pycolmap.Reconstruction(str(tiny.model_dir)), pycolmap.Reconstruction(str(layout.model_dir))
+    assert a.num_points3D() == b.num_points3D() > 0
+    poses = {im.name: im.cam_from_world().matrix() for im in b.images.values() if im.has_pose}
+    assert len(poses) == a.num_reg_images()
+    for im in a.images.values():
+        if im.has_pose:
+            np.testing.assert_allclose(im.cam_from_world().matrix(), poses[im.name], atol=1e-9)
+
+
+def test_matching_in_several_processes_gives_the_matches_of_one(tiny, tmp_path):
+    from histscene.build.reconstruct import match_pairs
+
+    pairs = [tuple(line.split()) for line in tiny.pairs.read_text().splitlines()]
+    assert len(pairs) >= 200  # enough for two processes
+    found = {}
+    for workers in (1, 2):
+        db = tmp_path / f"{workers}.db"
+        shutil.copy2(tiny.database, db)
+        con = sqlite3.connect(db)
+        con.execute("DELETE FROM matches")
+        con.execute("DELETE FROM two_view_geometries")
+        con.commit()
+        con.close()
+        (tmp_path / str(workers)).mkdir()
+        match_pairs(db, pairs, max_ratio=0.8, seed=0, workers=workers, tmp=tmp_path / str(workers))
+        found[workers] = _database_rows(db)
+    assert len(found[2]["geometries"]) == len(pairs)
+    assert found[1] == found[2] == _database_rows(tiny.database)
 
 
 def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, tmp_path):

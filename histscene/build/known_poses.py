@@ -128,7 +128,7 @@ def _ba_options(cfg: ReconstructConfig, *, refine_rotation: bool = True) -> pyco
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     ba.ceres.loss_function_scale = 2.0  # px: residuals beyond a few px are down-weighted
     ba.ceres.solver_options.max_num_iterations = 50
-    ba.ceres.solver_options.num_threads = cfg.num_threads
+    ba.ceres.solver_options.num_threads = cfg.map_threads
     return ba
 
 
@@ -152,7 +152,7 @@ def _mapper_options(cfg: ReconstructConfig, reproj_px: float) -> pycolmap.Increm
     opts.abs_pose_min_inlier_ratio = 0.1
     opts.abs_pose_refine_focal_length = False
     opts.abs_pose_refine_extra_params = False
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = cfg.map_threads
     opts.random_seed = cfg.seed
     return opts
 
