@@ -237,7 +237,9 @@ def match_pairs(
     for k in range(workers):
         copy, pair_file = tmp / f"match-{k}.db", tmp / f"pairs-{k}.txt"
         shutil.copy2(database, copy)
-        pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs[k::workers]))
+        pair_file.write_text(
+            "".join(f"{a} {b}\n" for a, b in pairs[k * len(pairs) // workers : (k + 1) * len(pairs) // workers])
+        )
         jobs.append((str(copy), str(pair_file), max_ratio, seed))
     ctx = multiprocessing.get_context("spawn")  # no fork of a process holding pycolmap/OpenMP threads
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
