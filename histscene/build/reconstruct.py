@@ -161,6 +161,12 @@ def number_images_in_order(database: Path, names: list[str]) -> bool:
     try:
         images = {im.name: im for im in db.read_all_images()}
         cameras = {cam.camera_id: cam for cam in db.read_all_cameras()}
+        missing = [n for n in names if n not in images]
+        if missing or len(images) != len(names):
+            raise ValueError(
+                f"{database}: SIFT extraction left {len(images)} of {len(names)} images "
+                f"(not extracted: {missing[:5]}); is an image unreadable?"
+            )
         if (
             [images[n].image_id for n in names]
             == [images[n].camera_id for n in names]
