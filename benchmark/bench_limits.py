@@ -41,7 +41,6 @@ from histscene.geometry import Pose, geodetic_to_enu
 from histscene.layout import SceneLayout, write_json
 
 RESULTS = Path(__file__).parent / "results"
-PAIR_ID_BASE = 2147483647  # COLMAP's pair_id = id1 * base + id2
 
 
 def best_cross_pairs(database: Path, groups: dict[str, str], members: set[str]) -> tuple[int, tuple[str, str] | None]:
@@ -53,7 +52,7 @@ def best_cross_pairs(database: Path, groups: dict[str, str], members: set[str]) 
         names = dict(con.execute("SELECT image_id, name FROM images"))
         best, pair = 0, None
         for pair_id, rows in con.execute("SELECT pair_id, rows FROM two_view_geometries WHERE rows > 0"):
-            a, b = names[pair_id // PAIR_ID_BASE], names[pair_id % PAIR_ID_BASE]
+            a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
             if (a in members) == (b in members) or groups.get(a) == groups.get(b):
                 continue
             if rows > best:

@@ -234,19 +234,17 @@ def match_pairs(
     matches and two-view geometries are copied into ``database``.
     """
     workers = max(1, min(workers, len(pairs) // 100))
-    if workers == 1:
-        pair_file = tmp / "pairs-0.txt"
-        pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-        _match_job((str(database), str(pair_file), max_ratio, seed))
-        return
     jobs = []
     for k in range(workers):
-        copy, pair_file = tmp / f"match-{k}.db", tmp / f"pairs-{k}.txt"
-        shutil.copy2(database, copy)
-        pair_file.write_text(
-            "".join(f"{a} {b}\n" for a, b in pairs[k * len(pairs) // workers : (k + 1) * len(pairs) // workers])
-        )
+        share = pairs[k * len(pairs) // workers : (k + 1) * len(pairs) // workers]
+        copy, pair_file = (database if workers == 1 else tmp / f"match-{k}.db"), tmp / f"pairs-{k}.txt"
+        if copy != database:
+            shutil.copy2(database, copy)
+        pair_file.write_text("".join(f"{a} {b}\n" for a, b in share))
         jobs.append((str(copy), str(pair_file), max_ratio, seed))
+    if workers == 1:
+        _match_job(jobs[0])
+        return
     ctx = multiprocessing.get_context("spawn")  # no fork of a process holding pycolmap/OpenMP threads
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         list(pool.map(_match_job, jobs))
