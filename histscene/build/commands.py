@@ -18,13 +18,12 @@ def register(sub: argparse._SubParsersAction) -> None:
             "own photos with --contemporary/--historic. Finished stages are skipped; an interrupted build resumes."
         ),
     )
-    p.add_argument(
-        "scene", help="built-in scene name, path to a scene .toml, or a new name with --contemporary"
-    )
-    p.add_argument(
-        "--root", help=f"parent folder of scene folders (default: ${ROOT_ENV} or ./histscene-data)"
-    )
+    p.add_argument("scene", help="built-in scene name, path to a scene .toml, or a new name with --contemporary")
+    p.add_argument("--root", help=f"parent folder of scene folders (default: ${ROOT_ENV} or ./histscene-data)")
     p.add_argument("--overwrite", action="store_true", help="redo the selected stages even when done")
+    p.add_argument(
+        "--dry-run", action="store_true", help="list the stages that would run and why; run nothing, write nothing"
+    )
     p.add_argument("--only", nargs="+", choices=list(STAGES), metavar="STAGE", help="run only these stages")
     p.add_argument(
         "--stages", nargs="+", choices=list(STAGES), metavar="STAGE",
@@ -32,9 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--contemporary", type=Path, help="folder of your contemporary photos (local source)")
     p.add_argument("--historic", type=Path, help="folder of your historic photos (local source)")
-    p.add_argument(
-        "--gps", type=Path, help="CSV of contemporary GPS (image, lat, lon[, alt]); else non-metric"
-    )
+    p.add_argument("--gps", type=Path, help="CSV of contemporary GPS (image, lat, lon[, alt]); else non-metric")
     p.add_argument("--naive", action="store_true", help="register with the plain pipeline (for comparison)")
     p.add_argument(
         "--features", choices=["sift", "aliked-lightglue", "sift+aliked-lightglue"],
@@ -45,6 +42,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("scenes", help="list the built-in scenes")
     s.set_defaults(func=_scenes)
+
+    st = sub.add_parser(
+        "status",
+        help="which build stages of a scene are done and which would rerun, and why",
+        description="Compare each stage's recorded inputs with the scene's current config and files "
+        "(what `histscene build SCENE --dry-run` prints). Nothing is written.",
+    )
+    st.add_argument("scene", help="built-in scene name, path to a scene .toml, or a scene built from own folders")
+    st.add_argument("--root", help=f"parent folder of scene folders (default: ${ROOT_ENV} or ./histscene-data)")
+    st.set_defaults(func=_status)
 
     w = sub.add_parser(
         "weights",
@@ -61,9 +68,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _build(args) -> int:
-    from histscene.build.run import build_scene
+    from histscene.build.run import build_scene, scene_status
 
-    build_scene(
+    (scene_status if args.dry_run else build_scene)(
         args.scene,
         root=args.root,
         overwrite=args.overwrite,
@@ -75,6 +82,13 @@ def _build(args) -> int:
         naive=args.naive,
         features=args.features,
     )
+    return 0
+
+
+def _status(args) -> int:
+    from histscene.build.run import scene_status
+
+    scene_status(args.scene, root=args.root)
     return 0
 
 

@@ -1,22 +1,29 @@
-"""Run the build stages of a scene in order, skipping the ones already done.
+"""Run the build stages of a scene in order, skipping the ones whose inputs have not changed.
 
 Each stage is a module ``histscene.build.<stage>`` exposing
-``run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict``. When a stage finishes, a
-marker ``stages/<stage>.done.json`` records the config digest it ran with, its wall time, peak memory and its
-summary. A stage whose marker matches the current config is skipped; an interrupted stage has no marker and is
-rerun (each stage resumes its own per-item work where it can).
+``run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict``. STAGE_INPUTS declares
+what each stage reads: config sections, earlier stages, and scene files no stage writes. A stage's
+fingerprint is a digest of exactly those (an earlier stage's fingerprint standing for its outputs). When a
+stage finishes, a marker ``stages/<stage>.done.json`` records its fingerprint, the digest of each input, its
+wall time, peak memory and summary. A stage runs when its fingerprint differs from its marker's, when it has
+no marker (never finished, or interrupted: each stage resumes its own per-item work where it can), or when
+an earlier stage runs. :func:`plan` says which stages would run and why without running any.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import importlib
+import json
 import logging
 import resource
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from pathlib import Path
 
-from histscene.config import SceneConfig, dump_toml
+from histscene.config import ConfigError, SceneConfig, dump_toml
 from histscene.layout import SceneLayout, atomic_path, read_json, write_json
 
 log = logging.getLogger("histscene.build")
@@ -34,17 +41,43 @@ STAGES: dict[str, str] = {
     "audit": "histscene.build.audit",
 }
 
-# which parts of the config each stage depends on (a stage reruns when one of them changes)
-STAGE_CONFIG: dict[str, tuple[str, ...]] = {
-    "ingest": ("sources",),
-    "reconstruct": ("build", "reconstruct"),
-    "align": ("build", "align"),
-    "register": ("build", "register"),
-    "filter": ("build", "filter"),
-    "neural": ("build", "neural"),
-    "validate": (),
-    "split": (),
-    "audit": (),
+# What each stage reads (a plain dict, one entry per stage of STAGES):
+# - "config": the config sections (dotted attribute paths of SceneConfig, e.g. "build.register") or single
+#   keys it reads; a path that names a sub-table not present yet also matches the flat keys that carry its
+#   name as a prefix ("build.register.learned" = the table [build.register.learned], or the
+#   build.register.learned_* keys of a config that keeps them flat);
+# - "stages": the earlier stages whose outputs it reads (their fingerprints are part of its own);
+# - "files": the scene-folder files it reads that no build stage writes (SceneLayout attribute names, hashed
+#   by content), such as the review decisions that `histscene review` edits.
+STAGE_INPUTS: dict[str, dict[str, tuple[str, ...]]] = {
+    "ingest": {"config": ("origin", "area", "historic_before_year", "sources"), "stages": (), "files": ()},
+    "reconstruct": {
+        "config": (
+            "origin",
+            "build.reconstruct",
+            # learned matching of the contemporary frames (features = "aliked-lightglue") uses these
+            "build.register.features",
+            "build.register.learned",
+            "build.register.verify_max_error_px",
+        ),
+        "stages": ("ingest",),
+        "files": (),
+    },
+    "align": {"config": ("origin", "build.align"), "stages": ("ingest", "reconstruct"), "files": ()},
+    "register": {"config": ("build.register",), "stages": ("ingest", "reconstruct", "align"), "files": ()},
+    "filter": {"config": ("build.filter",), "stages": ("ingest",), "files": ()},
+    "neural": {"config": ("build.neural",), "stages": ("ingest", "reconstruct", "align"), "files": ()},
+    "validate": {"config": ("build.validate",), "stages": ("ingest", "align", "register"), "files": ()},
+    "split": {
+        "config": ("name", "title"),
+        "stages": ("ingest", "align", "register", "filter", "validate"),
+        "files": ("decisions",),
+    },
+    "audit": {
+        "config": ("name",),
+        "stages": ("ingest", "reconstruct", "align", "register", "filter", "split"),
+        "files": (),
+    },
 }
 
 
@@ -57,19 +90,138 @@ class StageResult:
     summary: dict = field(default_factory=dict)
 
 
-def _digest(scene: SceneConfig, stage: str) -> str:
-    parts = STAGE_CONFIG.get(stage, ())
-    return scene.digest(*parts) if parts else scene.digest("name")
+@dataclass(kw_only=True)
+class StagePlan:
+    stage: str
+    run: bool  # True when the build would run this stage
+    reasons: list[str]  # why it runs (empty when it is skipped)
+    fingerprint: str  # the stage's current fingerprint (16 hex digits)
+    finished_at: str | None = None  # when its marker was written (None: never finished)
 
 
-def is_done(layout: SceneLayout, scene: SceneConfig, stage: str) -> bool:
-    marker = layout.stage_marker(stage)
-    if not marker.exists():
-        return False
+_MISSING = "<absent>"
+
+
+def _config_value(data: dict, path: str):
+    """The JSON-able value at a dotted path of ``SceneConfig.to_dict()`` (``_MISSING`` when there is none)."""
+    *parents, last = path.split(".")
+    for p in parents:
+        if not isinstance(data, dict) or p not in data:
+            return _MISSING
+        data = data[p]
+    if not isinstance(data, dict):
+        return _MISSING
+    if last in data:
+        return data[last]
+    flat = {k: v for k, v in data.items() if k.startswith(f"{last}_")}  # a sub-table kept as prefixed keys
+    return flat or _MISSING
+
+
+def _digest(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _file_digest(path: Path) -> str:
+    if not path.is_file():
+        return _MISSING
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, dict[str, str]]]:
+    """Per stage, the digests of everything it reads: {"config": {path: digest}, "files": {name: digest},
+    "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs)."""
+    data = scene.to_dict()
+    out: dict[str, dict[str, dict[str, str]]] = {}
+    for stage, decl in STAGE_INPUTS.items():  # pipeline order: an earlier stage's entry is already there
+        out[stage] = {
+            "config": {p: _digest(_config_value(data, p)) for p in decl["config"]},
+            "files": {name: _file_digest(getattr(layout, name)) for name in decl["files"]},
+            "stages": {up: _digest(out[up]) for up in decl["stages"]},
+        }
+    return out
+
+
+def fingerprint(scene: SceneConfig, layout: SceneLayout, stage: str) -> str:
+    """A stage's fingerprint: a digest of exactly the inputs STAGE_INPUTS declares for it."""
+    return _digest(all_inputs(scene, layout)[stage])
+
+
+def _stale_reasons(layout: SceneLayout, stage: str, now: dict[str, dict[str, str]]) -> list[str]:
+    """Why a stage's marker does not match its current inputs (empty: it is done)."""
+    path = layout.stage_marker(stage)
+    if not path.exists():
+        return ["not run yet"]
     try:
-        return read_json(marker).get("config_digest") == _digest(scene, stage)
+        marker = read_json(path)
     except ValueError:
-        return False
+        return [f"{layout.rel(path)} is unreadable"]
+    if marker.get("fingerprint") == _digest(now):
+        return []
+    before = marker.get("inputs")
+    if not isinstance(before, dict):
+        return ["its marker predates input fingerprints"]
+
+    def changed(kind: str) -> list[str]:
+        return [k for k, d in now[kind].items() if before.get(kind, {}).get(k) != d]
+
+    reasons = [f"config {p} changed" for p in changed("config")]
+    reasons += [f"{layout.rel(getattr(layout, n))} changed" for n in changed("files")]
+    reasons += [f"inputs of {s} changed" for s in changed("stages")]
+    return reasons or ["its inputs changed"]
+
+
+def plan(
+    scene: SceneConfig,
+    layout: SceneLayout,
+    *,
+    stages: list[str] | None = None,
+    overwrite: bool = False,
+    only: list[str] | None = None,
+) -> list[StagePlan]:
+    """Which of the selected stages a build would run, and why; nothing is written.
+
+    A stage runs when ``overwrite``, when it has no marker, when its fingerprint differs from its marker's, or
+    when an earlier stage runs (its outputs are this stage's inputs).
+    """
+    stages = _check_stages(scene, stages, only)
+    inputs = all_inputs(scene, layout)
+    out: list[StagePlan] = []
+    earlier: str | None = None
+    for stage in stages:
+        if only and stage not in only:
+            continue
+        reasons = ["--overwrite"] if overwrite else _stale_reasons(layout, stage, inputs[stage])
+        if earlier is not None:
+            reasons.append(f"an earlier stage ({earlier}) runs")
+        marker = layout.stage_marker(stage)
+        finished = None
+        if marker.exists():
+            with contextlib.suppress(ValueError):
+                finished = read_json(marker).get("finished_at")
+        out.append(
+            StagePlan(
+                stage=stage,
+                run=bool(reasons),
+                reasons=reasons,
+                fingerprint=_digest(inputs[stage]),
+                finished_at=finished,
+            )
+        )
+        if reasons and earlier is None:
+            earlier = stage
+    return out
+
+
+def _check_stages(scene: SceneConfig, stages: list[str] | None, only: list[str] | None) -> list[str]:
+    stages = list(stages or scene.build.stages)
+    unknown = [s for s in stages + list(only or []) if s not in STAGES]
+    if unknown:
+        raise ConfigError(f"unknown build stage(s) {unknown}; known: {', '.join(STAGES)}")
+    return stages
 
 
 def _invalidate_after(layout: SceneLayout, stages: list[str], index: int) -> None:
@@ -78,11 +230,16 @@ def _invalidate_after(layout: SceneLayout, stages: list[str], index: int) -> Non
         layout.stage_marker(later).unlink(missing_ok=True)
 
 
+def _load_stage(stage: str):
+    return importlib.import_module(STAGES[stage])
+
+
 def run_stage(scene: SceneConfig, layout: SceneLayout, stage: str, *, overwrite: bool = False) -> StageResult:
     """Run one stage (even if it is done, when ``overwrite``) and write its marker."""
     if stage not in STAGES:
-        raise ValueError(f"unknown build stage {stage!r}; known: {', '.join(STAGES)}")
-    module = importlib.import_module(STAGES[stage])
+        raise ConfigError(f"unknown build stage {stage!r}; known: {', '.join(STAGES)}")
+    module = _load_stage(stage)
+    inputs = all_inputs(scene, layout)[stage]  # what it reads as it starts
     t0 = time.perf_counter()
     summary = module.run(scene=scene, layout=layout, overwrite=overwrite) or {}
     seconds = time.perf_counter() - t0
@@ -91,7 +248,8 @@ def run_stage(scene: SceneConfig, layout: SceneLayout, stage: str, *, overwrite:
         layout.stage_marker(stage),
         {
             "stage": stage,
-            "config_digest": _digest(scene, stage),
+            "fingerprint": _digest(inputs),
+            "inputs": inputs,
             "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
             "seconds": round(seconds, 2),
             "peak_rss_mb": round(peak, 1),
@@ -116,40 +274,34 @@ def build(
     overwrite: bool = False,
     only: list[str] | None = None,
 ) -> list[StageResult]:
-    """Run the scene's build stages in order; skip those already done with the same config.
+    """Run the scene's build stages in order; skip those whose inputs are unchanged since they finished.
 
     ``stages`` defaults to ``scene.build.stages``; ``only`` restricts the run to a subset (still in order);
-    ``overwrite`` reruns the selected stages even when done.
+    ``overwrite`` reruns the selected stages even when done. Which stages run is :func:`plan`'s answer.
     """
-    stages = list(stages or scene.build.stages)
-    unknown = [s for s in stages + list(only or []) if s not in STAGES]
-    if unknown:
-        raise ValueError(f"unknown build stage(s) {unknown}; known: {', '.join(STAGES)}")
+    stages = _check_stages(scene, stages, only)
+    steps = plan(scene, layout, stages=stages, overwrite=overwrite, only=only)
     quiet_colmap(log.isEnabledFor(logging.DEBUG))
     layout.dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(layout.config) as tmp:
         tmp.write_text(dump_toml(scene))
     results: list[StageResult] = []
     reran = False
-    for i, stage in enumerate(stages):
-        if only and stage not in only:
-            continue
-        if not overwrite and not reran and is_done(layout, scene, stage):
-            marker = read_json(layout.stage_marker(stage))
-            log.info(
-                f"[{i + 1}/{len(stages)}] {stage}: done earlier ({marker.get('seconds', 0):.1f} s), skipped"
-            )
+    for step in steps:
+        i = stages.index(step.stage)
+        where = f"[{i + 1}/{len(stages)}] {step.stage}"
+        if not step.run:
+            marker = read_json(layout.stage_marker(step.stage))
+            log.info(f"{where}: done earlier ({marker.get('seconds', 0):.1f} s), skipped")
             results.append(
-                StageResult(
-                    stage=stage, skipped=True, seconds=0.0, peak_rss_mb=0.0, summary=marker["summary"]
-                )
+                StageResult(stage=step.stage, skipped=True, seconds=0.0, peak_rss_mb=0.0, summary=marker["summary"])
             )
             continue
-        log.info(f"[{i + 1}/{len(stages)}] {stage} ...")
+        log.info(f"{where} ... ({'; '.join(step.reasons)})")
         _invalidate_after(layout, stages, i)
         # after an earlier stage reran, a later stage's partial outputs are stale: redo them whole
-        res = run_stage(scene, layout, stage, overwrite=overwrite or reran)
-        log.info(f"[{i + 1}/{len(stages)}] {stage}: finished in {res.seconds:.1f} s")
+        res = run_stage(scene, layout, step.stage, overwrite=overwrite or reran)
+        log.info(f"{where}: finished in {res.seconds:.1f} s")
         results.append(res)
         reran = True  # later stages depend on this one's outputs
     return results

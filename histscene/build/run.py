@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from histscene.build.pipeline import build
+from histscene.build.pipeline import StagePlan, build, plan
 from histscene.config import (
     ConfigError,
     Origin,
@@ -62,20 +62,17 @@ def resolve_scene(
     return get_scene_config(scene)
 
 
-def build_scene(
+def configure_scene(
     scene: str,
     *,
     root=None,
-    overwrite: bool = False,
-    only: list[str] | None = None,
-    stages: list[str] | None = None,
     contemporary: Path | None = None,
     historic: Path | None = None,
     gps: Path | None = None,
     naive: bool = False,
     features: str | None = None,
-) -> dict:
-    """Build one scene folder under ``root`` and print a summary; returns {stage: summary}.
+) -> tuple[SceneConfig, SceneLayout]:
+    """The scene config a build would use (command-line overrides applied) and its folder.
 
     ``features``: local features of the reconstruct (known-pose scenes) and register stages, overriding the
     config's (``sift`` or ``aliked-lightglue``).
@@ -87,7 +84,52 @@ def build_scene(
         cfg.build.register = dataclasses.replace(cfg.build.register, features=features)
         recon = "aliked-lightglue" if features == "aliked-lightglue" else "sift"  # SIFT tracks for sift+learned
         cfg.build.reconstruct = dataclasses.replace(cfg.build.reconstruct, features=recon)
-    layout = SceneLayout(resolve_root(root) / cfg.name)
+    return cfg, SceneLayout(resolve_root(root) / cfg.name)
+
+
+def format_plan(steps: list[StagePlan]) -> str:
+    """One line per stage: whether a build would run it, and why."""
+    lines = []
+    for s in steps:
+        if s.run:
+            lines.append(f"{s.stage:<12} runs: {'; '.join(s.reasons)}")
+        else:
+            lines.append(f"{s.stage:<12} done ({s.finished_at or 'finished'}; inputs unchanged), skipped")
+    return "\n".join(lines)
+
+
+def scene_status(
+    scene: str,
+    *,
+    root=None,
+    stages: list[str] | None = None,
+    only: list[str] | None = None,
+    overwrite: bool = False,
+    **overrides,
+) -> list[StagePlan]:
+    """Print which stages ``histscene build SCENE`` would run and why; nothing is written."""
+    cfg, layout = configure_scene(scene, root=root, **overrides)
+    steps = plan(cfg, layout, stages=stages, only=only, overwrite=overwrite)
+    state = "" if layout.dir.exists() else " (no scene folder yet)"
+    print(f"histscene build {cfg.name} -> {layout.dir}{state}")
+    print(format_plan(steps))
+    return steps
+
+
+def build_scene(
+    scene: str,
+    *,
+    root=None,
+    overwrite: bool = False,
+    only: list[str] | None = None,
+    stages: list[str] | None = None,
+    **overrides,
+) -> dict:
+    """Build one scene folder under ``root`` and print a summary; returns {stage: summary}.
+
+    ``overrides``: the keyword arguments of :func:`configure_scene` (own folders, ``naive``, ``features``).
+    """
+    cfg, layout = configure_scene(scene, root=root, **overrides)
     t0 = time.perf_counter()
     print(f"histscene build {cfg.name} -> {layout.dir}")
     results = build(cfg, layout, stages=stages, overwrite=overwrite, only=only)

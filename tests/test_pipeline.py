@@ -1,0 +1,154 @@
+"""The build pipeline reruns a stage exactly when something it declares as an input changed, and every later
+stage with it; `plan` (build --dry-run, status) says which stages would run and why.
+
+The stages here are recording stand-ins for the real modules: what is tested is the pipeline's bookkeeping
+(fingerprints, markers, invalidation) with the real stage declarations and the real scene config."""
+
+import dataclasses
+import json
+import types
+from pathlib import Path
+
+import pytest
+
+from histscene.build import pipeline
+from histscene.build.pipeline import STAGE_INPUTS, STAGES, build, plan
+from histscene.config import ConfigError, get_scene_config
+from histscene.layout import SceneLayout
+
+ALL = list(STAGES)
+
+
+@pytest.fixture
+def ran(monkeypatch):
+    """Replace every stage module by one that records its name when it runs."""
+    calls: list[str] = []
+
+    def load(stage):
+        return types.SimpleNamespace(run=lambda *, scene, layout, overwrite=False: calls.append(stage) or {"n": 1})
+
+    monkeypatch.setattr(pipeline, "_load_stage", load)
+    return calls
+
+
+@pytest.fixture
+def scene_and_layout(tmp_path):
+    return get_scene_config("demo-tiny"), SceneLayout(tmp_path / "demo-tiny")
+
+
+def _run(scene, layout, calls, **kw) -> list[str]:
+    calls.clear()
+    build(scene, layout, stages=ALL, **kw)
+    return list(calls)
+
+
+def _reasons(scene, layout, stage) -> list[str]:
+    return next(s.reasons for s in plan(scene, layout, stages=ALL) if s.stage == stage)
+
+
+def _with_learned_keypoints_doubled(reg):
+    """The register config with its ALIKED keypoint budget doubled, wherever the config keeps it (a nested
+    [build.register.learned] table or a flat learned_* key)."""
+    names = {f.name for f in dataclasses.fields(reg)}
+    if "learned" in names:
+        return dataclasses.replace(
+            reg, learned=dataclasses.replace(reg.learned, max_keypoints=2 * reg.learned.max_keypoints)
+        )
+    return dataclasses.replace(reg, learned_max_keypoints=2 * reg.learned_max_keypoints)
+
+
+def _register_field_reconstruct_does_not_read(reg) -> str:
+    """A number field of [build.register] that only the register stage reads."""
+    read_by_reconstruct = {p.split(".")[-1] for p in STAGE_INPUTS["reconstruct"]["config"] if p.startswith("build.")}
+    for f in dataclasses.fields(reg):
+        value = getattr(reg, f.name)
+        numeric = isinstance(value, int | float) and not isinstance(value, bool)
+        if numeric and not any(f.name == r or f.name.startswith(f"{r}_") for r in read_by_reconstruct):
+            return f.name
+    raise AssertionError("no such field")
+
+
+def test_a_second_build_runs_nothing(ran, scene_and_layout):
+    scene, layout = scene_and_layout
+    assert _run(scene, layout, ran) == ALL
+    assert _run(scene, layout, ran) == []
+    assert all(not s.run for s in plan(scene, layout, stages=ALL))
+    marker = json.loads(layout.stage_marker("split").read_text())
+    assert set(marker["inputs"]) == {"config", "files", "stages"} and "decisions" in marker["inputs"]["files"]
+
+
+def test_learned_matching_settings_rerun_reconstruct(ran, scene_and_layout):
+    """reconstruct matches the contemporary frames with the register stage's learned-matcher settings."""
+    scene, layout = scene_and_layout
+    _run(scene, layout, ran)
+    scene.build.register = _with_learned_keypoints_doubled(scene.build.register)
+    assert _reasons(scene, layout, "reconstruct") == ["config build.register.learned changed"]
+    assert _run(scene, layout, ran) == ALL[ALL.index("reconstruct") :]
+
+
+def test_a_register_only_setting_leaves_reconstruct_done(ran, scene_and_layout):
+    scene, layout = scene_and_layout
+    _run(scene, layout, ran)
+    name = _register_field_reconstruct_does_not_read(scene.build.register)
+    reg = scene.build.register
+    scene.build.register = dataclasses.replace(reg, **{name: getattr(reg, name) + 1})
+    assert _run(scene, layout, ran) == ALL[ALL.index("register") :]
+
+
+def test_review_decisions_rerun_split(ran, scene_and_layout):
+    scene, layout = scene_and_layout
+    _run(scene, layout, ran)
+    layout.decisions.parent.mkdir(parents=True, exist_ok=True)
+    layout.decisions.write_text(json.dumps({"format": "x", "decisions": {"h1": {"decision": "reject"}}}))
+    steps = {s.stage: s for s in plan(scene, layout, stages=ALL)}
+    assert steps["split"].reasons == ["validation/decisions.json changed"]
+    assert steps["audit"].reasons == ["inputs of split changed", "an earlier stage (split) runs"]
+    assert not steps["validate"].run
+    assert _run(scene, layout, ran) == ["split", "audit"]
+    assert _run(scene, layout, ran) == []
+
+
+def test_a_config_change_mid_chain_reruns_that_stage_and_every_later_one(ran, scene_and_layout):
+    scene, layout = scene_and_layout
+    _run(scene, layout, ran)
+    field = next(
+        f.name for f in dataclasses.fields(scene.build.align) if isinstance(getattr(scene.build.align, f.name), float)
+    )
+    scene.build.align = dataclasses.replace(scene.build.align, **{field: getattr(scene.build.align, field) * 2 + 1})
+    steps = plan(scene, layout, stages=ALL)
+    assert [s.stage for s in steps if s.run] == ALL[ALL.index("align") :]
+    assert steps[ALL.index("align")].reasons == ["config build.align changed"]
+    assert "an earlier stage (align) runs" in steps[ALL.index("split")].reasons
+    assert _run(scene, layout, ran) == ALL[ALL.index("align") :]
+    # an interrupted stage (no marker) reruns with every later one, the earlier ones stay done
+    layout.stage_marker("filter").unlink()
+    assert _run(scene, layout, ran) == ALL[ALL.index("filter") :]
+
+
+def test_dry_run_writes_nothing_and_overwrite_says_so(ran, scene_and_layout):
+    scene, layout = scene_and_layout
+    steps = plan(scene, layout, stages=ALL)
+    assert not layout.dir.exists() and ran == []
+    assert steps[0].reasons == ["not run yet"]
+    _run(scene, layout, ran)
+    assert [s.reasons[0] for s in plan(scene, layout, stages=ALL, overwrite=True, only=["split"])] == ["--overwrite"]
+    with pytest.raises(ConfigError, match="unknown build stage"):
+        plan(scene, layout, stages=["ingest", "nope"])
+
+
+def test_every_declared_input_exists():
+    """A misspelt declaration would silently leave an input out of the fingerprint."""
+    scene = get_scene_config("demo-tiny")
+    data = scene.to_dict()
+    build_fields = {f.name for f in dataclasses.fields(scene.build)}
+    layout = SceneLayout(Path("/nonexistent"))
+    assert list(STAGE_INPUTS) == ALL
+    for i, (stage, decl) in enumerate(STAGE_INPUTS.items()):
+        assert set(decl) == {"config", "stages", "files"}
+        assert set(decl["stages"]) <= set(ALL[:i]), stage  # only earlier stages
+        for name in decl["files"]:
+            assert isinstance(getattr(type(layout), name), property), name
+        for path in decl["config"]:
+            if path == "build.validate" and "validate" not in build_fields:
+                continue  # validate runs with ValidateConfig's defaults until [build.validate] exists
+            assert pipeline._config_value(data, path) is not pipeline._MISSING, f"{stage}: {path}"
