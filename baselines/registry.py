@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from histscene.errors import HistsceneError
 from histscene.geometry import Pose
 from histscene.layout import SceneLayout
 
@@ -47,7 +48,7 @@ def query_ids(layout: SceneLayout, split: str = "test") -> list[str]:
 
 def get_baseline(name: str):
     if name not in BASELINES:
-        raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
+        raise HistsceneError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
     module, func = BASELINES[name].split(":")
     return getattr(importlib.import_module(module), func)
 

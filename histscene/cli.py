@@ -9,9 +9,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from histscene import __version__
+from histscene.errors import HistsceneError
 
 # verb group -> module that registers it (a plain dict, in the order shown by --help)
 COMMAND_MODULES: dict[str, str] = {
@@ -23,10 +25,6 @@ COMMAND_MODULES: dict[str, str] = {
     "evaluation": "histscene.evaluation.commands",  # eval, leaderboard, convert
     "baselines": "baselines.commands",  # baseline list / run
 }
-
-
-class HistsceneError(Exception):
-    """An error meant for the user: printed without a traceback, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,16 +57,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     try:
-        return int(args.func(args) or 0)
-    except (HistsceneError, ValueError, FileNotFoundError) as err:
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, while the handler below can still answer it
+        return code
+    except BrokenPipeError:
+        # the reader went away (`histscene scenes | head -1`): not an error; stop writing to the closed pipe
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except (HistsceneError, FileNotFoundError) as err:  # what the user can fix; anything else is a bug
         if args.verbose:
             raise
         print(f"histscene {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(
-            f"histscene {args.command}: interrupted; finished work is kept, rerun to resume", file=sys.stderr
-        )
+        print(f"histscene {args.command}: interrupted; finished work is kept, rerun to resume", file=sys.stderr)
         return 130
 
 

@@ -17,8 +17,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from histscene.errors import HistsceneError
 
-class ConfigError(ValueError):
+
+class ConfigError(HistsceneError):
     """A scene config that cannot be used; the message names the file and the key."""
 
 

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from histscene.errors import HistsceneError
+
 ROOT_ENV = "HISTSCENE_ROOT"
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
@@ -274,9 +276,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     """Yield a temporary path next to ``path``; rename it over ``path`` only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=suffix or path.suffix or ".tmp", dir=path.parent
-    )
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix or ".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     try:
@@ -302,7 +302,7 @@ def read_json(path: str | os.PathLike) -> Any:
     except FileNotFoundError:
         raise
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
+        raise HistsceneError(f"{path}: not valid JSON ({err})") from err
 
 
 def write_parquet(path: str | os.PathLike, frame) -> None:

@@ -1,10 +1,15 @@
 """Every `histscene` verb answers --help, and user errors exit 2 with a message instead of a traceback."""
 
 import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from histscene.cli import build_parser, main
+from histscene.errors import HistsceneError
 
 
 def _verbs(parser, prefix=()):
@@ -42,3 +47,39 @@ def test_scenes_lists_builtins(capsys):
     assert main(["scenes"]) == 0
     out = capsys.readouterr().out
     assert "demo" in out and "brandenburg-gate" in out
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch, capsys):
+    """Only histscene's own user errors become a one-line message; a bare ValueError is a bug."""
+    import histscene.build.commands as commands
+
+    def bug(args):
+        raise ValueError("an internal inconsistency")
+
+    monkeypatch.setattr(commands, "_scenes", bug)
+    with pytest.raises(ValueError, match="internal inconsistency"):
+        main(["scenes"])
+
+    def user_error(args):
+        raise HistsceneError("scene folder x: no such thing")
+
+    monkeypatch.setattr(commands, "_scenes", user_error)
+    assert main(["scenes"]) == 2
+    err = capsys.readouterr().err
+    assert "histscene scenes: error: scene folder x: no such thing" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("unbuffered", ["1", ""])
+def test_a_closed_pipe_is_not_an_error(unbuffered):
+    """`histscene scenes | head -1`: the reader is gone before the output is written."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1]), PYTHONUNBUFFERED=unbuffered)
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "histscene.cli", "scenes"], stdout=write_end, stderr=subprocess.PIPE, env=env
+        )
+    finally:
+        os.close(write_end)
+    assert done.returncode == 0
+    assert b"BrokenPipeError" not in done.stderr and b"Traceback" not in done.stderr

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from histscene.config import SceneConfig
+from histscene.errors import HistsceneError
 from histscene.features import LoadedEmbedder, encode_cached, load_embedder
 from histscene.features.scene import embedder_options, scene_images
 from histscene.layout import SceneLayout, write_json, write_parquet
@@ -59,10 +60,10 @@ class Selection:
 def select_targets(contemporary: np.ndarray, historic: np.ndarray, *, alpha: float) -> Selection:
     """Apply Eq. 1. contemporary: (M, D), historic: (N, D) embeddings; N >= 2 (else ValueError)."""
     if not alpha > 0:
-        raise ValueError(f"alpha must be positive, got {alpha}")
+        raise HistsceneError(f"alpha must be positive, got {alpha}")
     n = len(historic)
     if n < 2:
-        raise ValueError(
+        raise HistsceneError(
             f"target selection needs at least 2 readable historic images, found {n}: the threshold is "
             f"alpha x the largest pairwise distance among historic images ({RULE}), which needs a pair"
         )

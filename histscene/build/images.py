@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from histscene.errors import HistsceneError
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 
 
-class ImageError(ValueError):
+class ImageError(HistsceneError):
     """An image file that cannot be used; the message names the file and why."""
 
 

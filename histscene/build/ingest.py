@@ -13,6 +13,7 @@ import pandas as pd
 
 from histscene.build.images import ImageError, check_image
 from histscene.config import SceneConfig
+from histscene.errors import HistsceneError
 from histscene.layout import ROLES, SceneLayout, write_json, write_parquet
 from histscene.sources import MANIFEST_COLUMNS, get_source, manifest_frame
 
@@ -21,7 +22,7 @@ log = logging.getLogger("histscene.ingest")
 
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     if not scene.sources:
-        raise ValueError(f"scene {scene.name!r} has no [[sources]]: nothing to ingest")
+        raise HistsceneError(f"scene {scene.name!r} has no [[sources]]: nothing to ingest")
     frames = []
     for source in scene.sources:
         module = get_source(source.kind)
@@ -33,7 +34,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     rows = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(MANIFEST_COLUMNS))
     dup = rows["image_id"][rows["image_id"].duplicated()].tolist()
     if dup:
-        raise ValueError(f"two sources produced the same image id(s): {dup[:5]}")
+        raise HistsceneError(f"two sources produced the same image id(s): {dup[:5]}")
 
     rejected = []
     keep = []
@@ -55,7 +56,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         summary[role] = len(part)
     write_json(layout.ingest_report, {"rejected": rejected})
     if summary["contemporary"] == 0:
-        raise ValueError(f"scene {scene.name!r}: no usable contemporary image (see {layout.ingest_report})")
+        raise HistsceneError(f"scene {scene.name!r}: no usable contemporary image (see {layout.ingest_report})")
     if summary["historic"] == 0:
         log.warning(f"ingest: scene {scene.name!r} has no usable historic image")
     log.info(

@@ -43,13 +43,14 @@ from histscene.build.rigs import (
     yaw_from_rotation_homography,
 )
 from histscene.config import ReconstructConfig, SceneConfig
+from histscene.errors import HistsceneError
 from histscene.geometry import geodetic_to_enu
 from histscene.layout import SceneLayout, atomic_path, write_json
 
 log = logging.getLogger("histscene.reconstruct")
 
 
-class ReconstructionError(ValueError):
+class ReconstructionError(HistsceneError):
     """SfM produced no usable model; the message says what was tried."""
 
 

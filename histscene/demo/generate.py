@@ -30,6 +30,7 @@ from histscene.demo.photo import (
 from histscene.demo.render import render_view
 from histscene.demo.scene import DemoScene
 from histscene.demo.world import MONUMENT_BOUNDS, SQUARE_HALF, STREET_END, STREET_HALF, build_scene
+from histscene.errors import HistsceneError
 from histscene.geometry import Pose, enu_to_geodetic, look_at_cam_from_world
 from histscene.layout import SceneLayout, atomic_path, read_json, write_json, write_parquet
 
@@ -104,7 +105,7 @@ PRESETS: dict[str, DemoPreset] = {
 
 def get_preset(name: str) -> DemoPreset:
     if name not in PRESETS:
-        raise ValueError(f"unknown demo preset {name!r}; known: {', '.join(PRESETS)}")
+        raise HistsceneError(f"unknown demo preset {name!r}; known: {', '.join(PRESETS)}")
     return PRESETS[name]
 
 
@@ -198,7 +199,7 @@ def _distractor_chain(rng, scene: DemoScene, preset: DemoPreset, members: int) -
     ep = "contemporary"
     offsets = np.radians(preset.turn_offsets_deg)
     if members + 1 > len(offsets):
-        raise ValueError(f"demo preset: distractor_chain {members} needs {members + 1} turn_offsets_deg")
+        raise HistsceneError(f"demo preset: distractor_chain {members} needs {members + 1} turn_offsets_deg")
     for _ in range(200):
         if rng.random() < 0.6:
             c0 = _ring_position(rng, scene, ep, (14.0, 34.0), rng.uniform(0, 2 * np.pi), preset.camera_height_m)
@@ -298,7 +299,7 @@ def plan_shots(scene: DemoScene, preset: DemoPreset, seed: int, roles=("contempo
             target = np.array([rng.uniform(-4, 4), 0.0, rng.uniform(6.0, 13.0)])
             hfov = rng.uniform(60.0, 75.0)
         else:
-            raise ValueError(f"demo preset: unknown historic view kind {kind!r}")
+            raise HistsceneError(f"demo preset: unknown historic view kind {kind!r}")
         aspect = float(rng.choice([4 / 3, 3 / 2, 5 / 4, 1.0, 3 / 4, 2 / 3]))
         long_side = int(rng.integers(preset.historic_long_side[0], preset.historic_long_side[1] + 1))
         cf = tuple(float(rng.uniform(*preset.historic_process.crop_fraction)) for _ in range(4))

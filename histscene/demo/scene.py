@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from histscene.errors import HistsceneError
+
 SCENE_FORMAT = "histscene-demo-scene/1"
 EPOCHS = ("contemporary", "historic")
 PRESENT_IN = ("both", "contemporary", "historic")
@@ -85,7 +87,7 @@ class DemoScene:
         ids = [p.id for p in self.primitives]
         if len(set(ids)) != len(ids):
             dup = sorted({i for i in ids if ids.count(i) > 1})
-            raise ValueError(f"demo scene: duplicate primitive ids {dup[:5]}")
+            raise HistsceneError(f"demo scene: duplicate primitive ids {dup[:5]}")
         self.faces = [f for i, p in enumerate(self.primitives) for f in _faces_of(i, p)]
 
     @property
@@ -97,7 +99,7 @@ class DemoScene:
     def face_indices(self, epoch: str) -> np.ndarray:
         """Indices of the faces present in ``epoch`` (contemporary | historic)."""
         if epoch not in EPOCHS:
-            raise ValueError(f"unknown epoch {epoch!r}; known: {', '.join(EPOCHS)}")
+            raise HistsceneError(f"unknown epoch {epoch!r}; known: {', '.join(EPOCHS)}")
         return np.array([i for i, f in enumerate(self.faces) if f.present_in in ("both", epoch)], int)
 
     def to_dict(self) -> dict:
@@ -143,11 +145,11 @@ def _faces_of(index: int, p: Primitive) -> list[Face]:
             )
         ]
     if p.shape != "box":
-        raise ValueError(f"demo scene: primitive {p.id!r} has unknown shape {p.shape!r}")
+        raise HistsceneError(f"demo scene: primitive {p.id!r} has unknown shape {p.shape!r}")
     (x0, y0, z0), (x1, y1, z1) = p.lo, p.hi
     dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
     if min(dx, dy, dz) <= 0:
-        raise ValueError(f"demo scene: box {p.id!r} has lo {p.lo} not below hi {p.hi}")
+        raise HistsceneError(f"demo scene: box {p.id!r} has lo {p.lo} not below hi {p.hi}")
     top = p.top_material or p.material
     spec = [  # origin (top-left seen from outside), u (right), v (down), material
         ((x0, y0, z1), (dx, 0, 0), (0, 0, -dz), p.material),  # south face, normal -y
@@ -179,7 +181,7 @@ def load_scene(source: str | Path | dict) -> DemoScene:
         where = str(source)
         source = json.loads(Path(source).read_text())
     if source.get("format") != SCENE_FORMAT:
-        raise ValueError(f"{where}: format {source.get('format')!r} is not {SCENE_FORMAT!r}")
+        raise HistsceneError(f"{where}: format {source.get('format')!r} is not {SCENE_FORMAT!r}")
     prims = []
     for i, d in enumerate(source["primitives"]):
         try:
@@ -189,7 +191,7 @@ def load_scene(source: str | Path | dict) -> DemoScene:
                     d[k] = tuple(float(x) for x in d[k])
             prims.append(Primitive(**d))
         except TypeError as err:
-            raise ValueError(f"{where}: primitives[{i}] is malformed ({err})") from err
+            raise HistsceneError(f"{where}: primitives[{i}] is malformed ({err})") from err
     return DemoScene(
         seed=int(source["seed"]),
         primitives=prims,

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from histscene.errors import HistsceneError
+
 _LETTERS = string.ascii_uppercase + string.digits
 
 
@@ -470,7 +472,7 @@ def make_texture(
 ) -> np.ndarray:
     """The texture of one face, float32 (H, W, 3) in [0, 1]; deterministic in ``seed``."""
     if material not in MATERIALS:
-        raise ValueError(f"unknown demo material {material!r}; known: {', '.join(MATERIALS)}")
+        raise HistsceneError(f"unknown demo material {material!r}; known: {', '.join(MATERIALS)}")
     spec = MATERIALS[material]
     ppm = spec.ppm * scale
     ppm = min(ppm, max_px / max(width_m, height_m, 1e-6))

@@ -20,6 +20,7 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path, PurePosixPath
 
+from histscene.errors import HistsceneError
 from histscene.evaluation.predictions import write_predictions
 from histscene.evaluation.thresholds import QUAT_NORM_TOL
 from histscene.geometry import Pose
@@ -29,7 +30,7 @@ def _floats(parts: list[str], where: str) -> list[float]:
     try:
         return [float(p) for p in parts]
     except ValueError:
-        raise ValueError(f"{where}: expected numbers, got {' '.join(parts)!r}") from None
+        raise HistsceneError(f"{where}: expected numbers, got {' '.join(parts)!r}") from None
 
 
 def _lines(path: Path, comment: str = "#") -> Iterator[tuple[int, str]]:
@@ -45,7 +46,7 @@ def read_ltl(path: Path, **_) -> dict[str, tuple[list[float], list[float]]]:
     for no, s in _lines(path):
         parts = s.split()
         if len(parts) != 8:
-            raise ValueError(f"{path}:{no}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(parts)}")
+            raise HistsceneError(f"{path}:{no}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(parts)}")
         v = _floats(parts[1:], f"{path}:{no}")
         out[parts[0]] = (v[:4], v[4:])
     return out
@@ -66,7 +67,7 @@ def read_colmap(path: Path, **_) -> dict[str, tuple[list[float], list[float]]]:
             continue
         parts = line.split()
         if len(parts) < 10:
-            raise ValueError(f"{path}:{no}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
+            raise HistsceneError(f"{path}:{no}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'")
         v = _floats(parts[1:8], f"{path}:{no}")
         out[" ".join(parts[9:])] = (v[:4], v[4:])
         pose_line = False
@@ -80,17 +81,17 @@ def read_kapture(path: Path, *, records: Path | None = None, **_) -> dict[str, t
         for no, s in _lines(Path(records)):
             parts = [p.strip() for p in s.split(",")]
             if len(parts) < 3:
-                raise ValueError(f"{records}:{no}: expected 'timestamp, device_id, image_path'")
+                raise HistsceneError(f"{records}:{no}: expected 'timestamp, device_id, image_path'")
             names[(parts[0], parts[1])] = parts[2]
     out = {}
     for no, s in _lines(path):
         parts = [p.strip() for p in s.split(",")]
         if len(parts) != 9:
-            raise ValueError(f"{path}:{no}: expected 'timestamp, device_id, qw, qx, qy, qz, tx, ty, tz'")
+            raise HistsceneError(f"{path}:{no}: expected 'timestamp, device_id, qw, qx, qy, qz, tx, ty, tz'")
         v = _floats(parts[2:], f"{path}:{no}")
         key = (parts[0], parts[1])
         if records is not None and key not in names:
-            raise ValueError(f"{path}:{no}: timestamp {parts[0]} device {parts[1]} not in {records}")
+            raise HistsceneError(f"{path}:{no}: timestamp {parts[0]} device {parts[1]} not in {records}")
         out[names.get(key, parts[1])] = (v[:4], v[4:])
     return out
 
@@ -116,7 +117,7 @@ def convert(
 ) -> dict:
     """Convert a pose file to a predictions file; return {"written", "entries"}. ValueError on bad input."""
     if fmt not in READERS:
-        raise ValueError(f"unknown input format {fmt!r}; choose from {', '.join(READERS)}")
+        raise HistsceneError(f"unknown input format {fmt!r}; choose from {', '.join(READERS)}")
     src = Path(input_path)
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
@@ -126,14 +127,14 @@ def convert(
     for name, (q, t) in raw.items():
         qid = name_to_query_id(name, scene, prefix)
         if qid in poses:
-            raise ValueError(f"{src}: names {origin[qid]!r} and {name!r} both map to {qid!r}")
+            raise HistsceneError(f"{src}: names {origin[qid]!r} and {name!r} both map to {qid!r}")
         norm = math.sqrt(sum(v * v for v in q))
         if not abs(norm - 1.0) <= QUAT_NORM_TOL:
-            raise ValueError(f"{src}: {name!r}: quaternion norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL})")
+            raise HistsceneError(f"{src}: {name!r}: quaternion norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL})")
         poses[qid] = Pose.from_qt(q, t)
         origin[qid] = name
     if not poses:
-        raise ValueError(f"{src}: no poses found")
+        raise HistsceneError(f"{src}: no poses found")
     metadata = {"converted_from": {"format": fmt, "file": src.name}}
     path = write_predictions(out, method, poses, metadata=metadata)
     return {"written": str(path), "entries": len(poses)}

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.geometry import quat_wxyz_to_matrix
 from histscene.layout import SceneLayout
 
@@ -39,25 +40,25 @@ def load_ground_truth(scene: str, *, root: str | os.PathLike | None = None, spli
     layout = SceneLayout.of(scene, root)
     path = layout.ground_truth(split)
     if not layout.dir.is_dir():
-        raise ValueError(f"unknown scene {scene!r}: no scene folder {layout.dir} (set --root)")
+        raise HistsceneError(f"unknown scene {scene!r}: no scene folder {layout.dir} (set --root)")
     if not path.is_file():
-        raise ValueError(f"scene {scene!r} has no ground truth for split {split!r} ({path}); build it first")
+        raise HistsceneError(f"scene {scene!r} has no ground truth for split {split!r} ({path}); build it first")
     try:
         doc = json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: ground truth is not valid JSON ({err})") from err
+        raise HistsceneError(f"{path}: ground truth is not valid JSON ({err})") from err
     if doc.get("format") != GT_FORMAT:
-        raise ValueError(f"{path}: ground truth format {doc.get('format')!r}, expected {GT_FORMAT!r}")
+        raise HistsceneError(f"{path}: ground truth format {doc.get('format')!r}, expected {GT_FORMAT!r}")
     queries = doc.get("queries") or {}
     ids = sorted(queries)
     bad = [q for q in ids if not q.startswith(f"{scene}/")]
     if bad:
-        raise ValueError(f"{path}: query {bad[0]!r} is not keyed '<scene>/<image id>' for scene {scene!r}")
+        raise HistsceneError(f"{path}: query {bad[0]!r} is not keyed '<scene>/<image id>' for scene {scene!r}")
     try:
         q = np.array([queries[i]["qvec_wxyz"] for i in ids], float).reshape(-1, 4)
         t = np.array([queries[i]["tvec"] for i in ids], float).reshape(-1, 3)
     except (KeyError, ValueError, TypeError) as err:
-        raise ValueError(f"{path}: malformed query pose ({err})") from err
+        raise HistsceneError(f"{path}: malformed query pose ({err})") from err
     metric = bool(doc.get("metric", False))
     return GroundTruth(
         scene=scene,

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from histscene.errors import HistsceneError
 from histscene.evaluation.evaluate import SUMMARY_FORMAT
 from histscene.layout import atomic_path
 
@@ -45,19 +46,19 @@ def load_summaries(paths: list[str | os.PathLike]) -> list[dict]:
         try:
             s = json.loads(p.read_text())
         except json.JSONDecodeError as err:
-            raise ValueError(f"{p}: not valid JSON ({err})") from err
+            raise HistsceneError(f"{p}: not valid JSON ({err})") from err
         if not isinstance(s, dict) or s.get("format") != SUMMARY_FORMAT:
-            raise ValueError(f"{p}: not a {SUMMARY_FORMAT} summary")
+            raise HistsceneError(f"{p}: not a {SUMMARY_FORMAT} summary")
         if s["method"] in seen:
-            raise ValueError(f"{p}: method {s['method']!r} already given by {seen[s['method']]}")
+            raise HistsceneError(f"{p}: method {s['method']!r} already given by {seen[s['method']]}")
         seen[s["method"]] = p
         s["_dir"] = p.parent
         out.append(s)
     if not out:
-        raise ValueError("no summaries given")
+        raise HistsceneError("no summaries given")
     splits = {s["split"] for s in out}
     if len(splits) > 1:
-        raise ValueError(f"summaries mix splits {sorted(splits)}; build one leaderboard per split")
+        raise HistsceneError(f"summaries mix splits {sorted(splits)}; build one leaderboard per split")
     return out
 
 

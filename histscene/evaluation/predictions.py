@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.evaluation.thresholds import MAX_PREDICTIONS_BYTES, QUAT_NORM_TOL, ROTATION_ORTHO_TOL
 from histscene.geometry import Pose, quat_wxyz_to_matrix
 from histscene.layout import atomic_path
@@ -39,7 +40,7 @@ MAX_LISTED_PROBLEMS = 25  # the error message lists this many problems, then a c
 SCHEMA_CHECK_MAX_ENTRIES = 5000
 
 
-class PredictionsError(ValueError):
+class PredictionsError(HistsceneError):
     """A predictions file that cannot be scored. ``problems`` lists every problem found (entry: field: what)."""
 
     def __init__(self, source: str, problems: list[str]):
@@ -372,7 +373,7 @@ def write_predictions(
             }
         for k, v in ((extras or {}).get(qid) or {}).items():
             if k not in EXTRAS:
-                raise ValueError(f"{qid}: unknown extra {k!r}; allowed: {', '.join(EXTRAS)}")
+                raise HistsceneError(f"{qid}: unknown extra {k!r}; allowed: {', '.join(EXTRAS)}")
             e[k] = float(v)
         entries[qid] = e
     doc = {

@@ -17,6 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
+from histscene.errors import HistsceneError
+
 EMBEDDER_KINDS = ("global", "patch")
 OFFLINE_ENV = "HISTSCENE_OFFLINE"  # "1": never try the network for weights, use only local caches
 
@@ -59,7 +61,7 @@ class CheckpointMismatch(ValueError):
     """A checkpoint file whose tensors do not fit the requested architecture; the message names both."""
 
 
-class UnreadableImage(ValueError):
+class UnreadableImage(HistsceneError):
     """An image file that cannot be decoded."""
 
 

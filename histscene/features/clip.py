@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.features.base import (
     OFFLINE_ENV,
     CheckpointMismatch,
@@ -67,7 +68,7 @@ class ClipEmbedder:
         from open_clip import pretrained as oc_pretrained
 
         if model_name not in open_clip.list_models():
-            raise ValueError(f"unknown open_clip model {model_name!r} (see open_clip.list_models())")
+            raise HistsceneError(f"unknown open_clip model {model_name!r} (see open_clip.list_models())")
         self.model_name, self.batch_size = model_name, batch_size
         checkpoint = checkpoint or os.environ.get(CLIP_CHECKPOINT_ENV) or None
         offline = env_flag(OFFLINE_ENV) if offline is None else offline
@@ -112,7 +113,7 @@ class ClipEmbedder:
         from open_clip import pretrained as oc_pretrained
 
         if not cfg:
-            raise ValueError(
+            raise HistsceneError(
                 f"open_clip has no pretrained tag {pretrained!r} for {model_name!r}; known: "
                 f"{', '.join(open_clip.list_pretrained_tags_by_model(model_name)) or 'none'}"
             )

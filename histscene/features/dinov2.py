@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.features.base import (
     OFFLINE_ENV,
     CheckpointMismatch,
@@ -82,7 +83,7 @@ class Dinov2PatchEncoder:
         self.model = model.eval()
         patch = model.patch_embed.patch_size[0]
         if crop % patch:
-            raise ValueError(f"crop {crop} px is not a multiple of the patch size {patch} px")
+            raise HistsceneError(f"crop {crop} px is not a multiple of the patch size {patch} px")
         self.grid = crop // patch
         self.dim = int(model.embed_dim)
 

@@ -6,6 +6,7 @@ import importlib
 import logging
 from dataclasses import dataclass, field
 
+from histscene.errors import HistsceneError
 from histscene.features.base import Embedder, WeightsUnavailable
 
 log = logging.getLogger(__name__)
@@ -79,7 +80,7 @@ class LoadedEmbedder:
 
 def _construct(name: str, options: dict) -> Embedder:
     if name not in EMBEDDERS:
-        raise ValueError(f"unknown embedder {name!r}; known: {', '.join(EMBEDDERS)}")
+        raise HistsceneError(f"unknown embedder {name!r}; known: {', '.join(EMBEDDERS)}")
     module_name, cls_name = EMBEDDERS[name].factory.split(":")
     return getattr(importlib.import_module(module_name), cls_name)(**options)
 
@@ -95,11 +96,13 @@ def load_embedder(
     ``kind``, when given, must match the entry's kind ("global" or "patch").
     """
     if name not in EMBEDDERS:
-        raise ValueError(f"unknown embedder {name!r}; known: {', '.join(EMBEDDERS)}")
+        raise HistsceneError(f"unknown embedder {name!r}; known: {', '.join(EMBEDDERS)}")
     entry = EMBEDDERS[name]
     if kind is not None and entry.kind != kind:
         known = [k for k, e in EMBEDDERS.items() if e.kind == kind]
-        raise ValueError(f"embedder {name!r} is a {entry.kind} embedder; a {kind} one is needed: {', '.join(known)}")
+        raise HistsceneError(
+            f"embedder {name!r} is a {entry.kind} embedder; a {kind} one is needed: {', '.join(known)}"
+        )
     options = dict(options or {})
     try:
         return LoadedEmbedder(embedder=_construct(name, options), requested=name, options=options)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from histscene.config import SceneConfig
+from histscene.errors import HistsceneError
 from histscene.features.cache import encode_cached
 from histscene.features.registry import EMBEDDERS, LoadedEmbedder, load_embedder
 from histscene.layout import ROLES, SceneLayout
@@ -25,11 +26,11 @@ def scene_images(layout: SceneLayout, role: str) -> list[tuple[str, Path, str | 
     frame = pd.read_parquet(path)
     for column in ("image_id", "path"):
         if column not in frame.columns:
-            raise ValueError(f"{path}: manifest has no column {column!r} (docs/CONTRACTS.md#manifests)")
+            raise HistsceneError(f"{path}: manifest has no column {column!r} (docs/CONTRACTS.md#manifests)")
     out = []
     for k, row in enumerate(frame.itertuples(index=False)):
         if not isinstance(row.path, str) or not row.path:
-            raise ValueError(f"{path}: row {k} (image_id {row.image_id!r}) has no path")
+            raise HistsceneError(f"{path}: row {k} (image_id {row.image_id!r}) has no path")
         sha = getattr(row, "sha256", None)
         out.append((str(row.image_id), layout.abs(row.path), sha if isinstance(sha, str) and sha else None))
     return out
@@ -55,7 +56,7 @@ def embed_scene(
     embedder used (``fallback: true`` when a classical substitute replaced it) and the cache folder.
     """
     if embedder not in EMBEDDERS:
-        raise ValueError(f"unknown embedder {embedder!r}; known: {', '.join(EMBEDDERS)}")
+        raise HistsceneError(f"unknown embedder {embedder!r}; known: {', '.join(EMBEDDERS)}")
     loaded = loaded or load_embedder(embedder, options=embedder_options(scene, embedder))
     summary: dict = {"scene": scene.name, **loaded.info(), "roles": {}}
     for role in roles:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 
 WHAT = (
@@ -78,7 +79,7 @@ def selection_quality(layout: SceneLayout) -> dict | None:
     sel = pd.read_parquet(layout.targets)
     for column in ("image_id", "status", "nearest_distance", "kept"):
         if column not in sel.columns:
-            raise ValueError(f"{layout.targets}: selection has no column {column!r} (docs/FEATURES.md)")
+            raise HistsceneError(f"{layout.targets}: selection has no column {column!r} (docs/FEATURES.md)")
     sel = sel[(sel["status"] == "ok") & sel["image_id"].astype(str).isin(truth.keys())]
     labels = np.array([truth[str(i)] for i in sel["image_id"]], bool)
     kept = sel["kept"].to_numpy(bool)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.neural.config import PRESETS
 
 
@@ -31,7 +32,7 @@ def _read_pose_file(path: str) -> tuple[list[float], list[float], list[float], l
     try:
         return data["qvec_wxyz"], data["tvec"], data["intrinsics"], data["size"]
     except KeyError as err:
-        raise ValueError(f"{path}: pose file lacks field {err} (need qvec_wxyz, tvec, intrinsics, size)") from None
+        raise HistsceneError(f"{path}: pose file lacks field {err} (need qvec_wxyz, tvec, intrinsics, size)") from None
 
 
 def _render(args) -> int:
@@ -42,7 +43,7 @@ def _render(args) -> int:
         q, t, intr, size = _read_pose_file(args.pose_file)
     else:
         if args.pose is None or args.intrinsics is None or args.size is None:
-            raise ValueError("give --pose, --intrinsics and --size, or --pose-file")
+            raise HistsceneError("give --pose, --intrinsics and --size, or --pose-file")
         q, t, intr, size = args.pose[:4], args.pose[4:], args.intrinsics, args.size
     fx, fy, cx, cy = intr
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])

@@ -12,6 +12,8 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 
+from histscene.errors import HistsceneError
+
 
 @dataclass(kw_only=True)
 class RayCacheConfig:
@@ -252,5 +254,5 @@ PRESETS: dict[str, TensorfConfig] = {
 def get_preset(name: str) -> TensorfConfig:
     """A copy of a named preset (``tiny``, ``cpu``, ``full``)."""
     if name not in PRESETS:
-        raise ValueError(f"unknown neural preset {name!r}; known: {', '.join(PRESETS)}")
+        raise HistsceneError(f"unknown neural preset {name!r}; known: {', '.join(PRESETS)}")
     return dataclasses.replace(PRESETS[name])

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.geometry import Pose
 from histscene.layout import SceneLayout
 from histscene.neural.config import TensorfConfig
@@ -99,7 +100,7 @@ def _box_from_points(
     lo, hi = np.percentile(points, cfg.box_percentiles, axis=0)
     size = hi - lo
     if not size.max() > 0:
-        raise ValueError(f"{where}: the sparse points are degenerate (box size {size.round(3)} m in ENU)")
+        raise HistsceneError(f"{where}: the sparse points are degenerate (box size {size.round(3)} m in ENU)")
     size = np.maximum(size, 0.05 * size.max())  # a flat point cloud still needs a thick box
     centre = (lo + hi) / 2
     half = size / 2 * (1 + 2 * margin)
@@ -171,7 +172,7 @@ def _box_landmark(points, centres, axes, cfg, where):
     score = landmark_scores(near, centres, axes, cfg.landmark_cone_deg) if len(near) else np.zeros(0)
     keep = near[score >= np.percentile(score, cfg.landmark_score_percentile)] if len(near) else near
     if len(keep) < cfg.min_points:
-        raise ValueError(
+        raise HistsceneError(
             f"{where}: only {len(keep)} sparse points lie near the cameras' optical axes; at least "
             f"{cfg.min_points} are needed (neural preset fields landmark_cone_deg, landmark_score_percentile, "
             "or box_mode = 'points')"
@@ -197,12 +198,12 @@ def scene_box(
     points = np.asarray(points, float).reshape(-1, 3)
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) < cfg.min_points:
-        raise ValueError(
+        raise HistsceneError(
             f"{where}: only {len(points)} sparse 3-D points; at least {cfg.min_points} are needed to bound "
             "the scene box (neural preset field min_points)"
         )
     if cfg.box_mode not in BOX_MODES:
-        raise ValueError(f"unknown neural box_mode {cfg.box_mode!r}; known: {', '.join(BOX_MODES)}")
+        raise HistsceneError(f"unknown neural box_mode {cfg.box_mode!r}; known: {', '.join(BOX_MODES)}")
     centres = np.zeros((0, 3)) if centres is None else np.asarray(centres, float).reshape(-1, 3)
     axes = np.zeros((0, 3)) if axes is None else np.asarray(axes, float).reshape(-1, 3)
     return BOX_MODES[cfg.box_mode](points, centres, axes, cfg, where)
@@ -231,7 +232,7 @@ def _load_view(image, camera, index: int, path: Path, max_size: int) -> View:
         raise FileNotFoundError(f"{path}: image {image.name!r} of the SfM model is missing or unreadable")
     h0, w0 = bgr.shape[:2]
     if (w0, h0) != (camera.width, camera.height):
-        raise ValueError(
+        raise HistsceneError(
             f"{path}: image is {w0}x{h0} px but camera {camera.camera_id} in the model is "
             f"{camera.width}x{camera.height} px"
         )
@@ -260,7 +261,7 @@ def load_scene(layout: SceneLayout, cfg: TensorfConfig) -> SceneData:
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     box_min, box_max = scene_box(points, cfg, where, *camera_axes(images))
     if len(images) < 2:
-        raise ValueError(f"{where}: {len(images)} posed image(s); the neural scene needs at least 2")
+        raise HistsceneError(f"{where}: {len(images)} posed image(s); the neural scene needs at least 2")
     folder = layout.images_dir("contemporary")
     missing = [im.name for im in images if not (folder / im.name).exists()]
     if missing:

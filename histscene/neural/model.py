@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from histscene.errors import HistsceneError
 from histscene.neural.config import TensorfConfig
 
 MAT_IDS = ((0, 1), (0, 2), (1, 2))  # plane axes: XY, XZ, YZ
@@ -45,7 +46,7 @@ SPACES = ("box", "contracted")  # TensorfConfig.space: what the grid covers (mod
 def grid_span(cfg: TensorfConfig) -> float:
     """Half-width of the grid in contracted units: 1 for ``box``, ``1 + contract_outer`` for ``contracted``."""
     if cfg.space not in SPACES:
-        raise ValueError(f"unknown neural space {cfg.space!r}; known: {', '.join(SPACES)}")
+        raise HistsceneError(f"unknown neural space {cfg.space!r}; known: {', '.join(SPACES)}")
     return 1.0 + cfg.contract_outer if cfg.space == "contracted" else 1.0
 
 
@@ -226,7 +227,7 @@ class TensoRF(nn.Module):
     def __init__(self, cfg: TensorfConfig, box_min, box_max, resolution: list[int], num_images: int):
         super().__init__()
         if cfg.background not in BACKGROUNDS:
-            raise ValueError(f"unknown background {cfg.background!r}; known: {', '.join(BACKGROUNDS)}")
+            raise HistsceneError(f"unknown background {cfg.background!r}; known: {', '.join(BACKGROUNDS)}")
         self.cfg = cfg
         self.register_buffer("box_min", torch.as_tensor(np.asarray(box_min), dtype=torch.float32))
         self.register_buffer("box_max", torch.as_tensor(np.asarray(box_max), dtype=torch.float32))

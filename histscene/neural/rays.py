@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout, atomic_path
 from histscene.neural.config import RayCacheConfig
 from histscene.neural.model import TensoRF
@@ -188,7 +189,7 @@ def _snap_from_viewpoints(model, xd, normals, rc, g, views):
     pick = _refill(torch.arange(len(xd), device=dev), ok, g)
     xd, cam, dirs = xs[pick], cam[pick], dirs[pick]
     if rc.normal_mode not in NORMAL_MODES:
-        raise ValueError(f"unknown ray_cache.normal_mode {rc.normal_mode!r}; known: {', '.join(NORMAL_MODES)}")
+        raise HistsceneError(f"unknown ray_cache.normal_mode {rc.normal_mode!r}; known: {', '.join(NORMAL_MODES)}")
     normals = NORMAL_MODES[rc.normal_mode](model, xd, cam, dirs, rc, g)
     flip = ((cam - xd) * normals).sum(-1, keepdim=True) < 0
     return xd, torch.where(flip, -normals, normals), share
@@ -308,7 +309,7 @@ def build_ray_cache(
     snapped_share, mode = None, None
     if rc.snap_to_surface:
         if rc.snap_mode not in SNAP_MODES:
-            raise ValueError(f"unknown ray_cache.snap_mode {rc.snap_mode!r}; known: {', '.join(SNAP_MODES)}")
+            raise HistsceneError(f"unknown ray_cache.snap_mode {rc.snap_mode!r}; known: {', '.join(SNAP_MODES)}")
         mode = rc.snap_mode if viewpoints is not None and len(viewpoints) else "normal"
         xd, normals, snapped_share = SNAP_MODES[mode](model, xd, normals, rc, g, (viewpoints, view_axes))
 
@@ -378,6 +379,6 @@ def load_ray_cache(layout: SceneLayout) -> RayCache:
     with np.load(path) as z:
         params = json.loads(str(z["params"]))
         if params.get("format") != CACHE_FORMAT:
-            raise ValueError(f"{path}: format {params.get('format')!r} is not {CACHE_FORMAT!r}")
+            raise HistsceneError(f"{path}: format {params.get('format')!r} is not {CACHE_FORMAT!r}")
         arrays = {k: z[k] for k in RayCache.__dataclass_fields__ if k != "params"}
     return RayCache(params=params, **arrays)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from histscene.errors import HistsceneError
 from histscene.geometry import Pose
 from histscene.layout import SceneLayout, write_json
 from histscene.neural.config import TensorfConfig, get_preset
@@ -53,7 +54,7 @@ def load_model(layout: SceneLayout, device: str | None = None) -> tuple[TensoRF,
         raise FileNotFoundError(f"{path}: no trained TensoRF for scene {layout.name!r} (run `histscene neural`)")
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     if ckpt.get("format") != "histscene-tensorf/1":
-        raise ValueError(f"{path}: not a histscene TensoRF checkpoint")
+        raise HistsceneError(f"{path}: not a histscene TensoRF checkpoint")
     dev = pick_device(device)
     meta = {k: ckpt[k] for k in ("scene", "scene_fingerprint", "config_digest", "step")}
     return model_from_checkpoint(ckpt, dev), meta
@@ -135,7 +136,7 @@ def render_to_file(
     out.parent.mkdir(parents=True, exist_ok=True)
     bgr = cv2.cvtColor((res["rgb"] * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR)
     if not cv2.imwrite(str(out), bgr):
-        raise ValueError(f"{out}: cannot write an image with this suffix (use .png or .jpg)")
+        raise HistsceneError(f"{out}: cannot write an image with this suffix (use .png or .jpg)")
     np.save(out.with_suffix(".depth.npy"), res["depth"])
     return {
         "image": str(out),

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout, atomic_path, write_json
 from histscene.neural.config import TensorfConfig, get_preset
 from histscene.neural.data import SceneData, View, load_scene
@@ -65,15 +66,15 @@ def fit_gain(rendered: np.ndarray, target: np.ndarray) -> np.ndarray:
 def check_compatible(ckpt: dict, *, fingerprint: str, cfg: TensorfConfig, path, scene: str) -> None:
     """Raise a clear ValueError when a checkpoint belongs to another scene or another preset."""
     if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a histscene TensoRF checkpoint (format {ckpt.get('format')!r})")
+        raise HistsceneError(f"{path}: not a histscene TensoRF checkpoint (format {ckpt.get('format')!r})")
     if ckpt["scene_fingerprint"] != fingerprint:
-        raise ValueError(
+        raise HistsceneError(
             f"{path}: checkpoint was trained on another scene ({ckpt.get('scene')!r}, images/poses "
             f"fingerprint {ckpt['scene_fingerprint']}) than {scene!r} ({fingerprint}); remove it or rerun "
             "with overwrite"
         )
     if ckpt["config_digest"] != cfg.digest():
-        raise ValueError(
+        raise HistsceneError(
             f"{path}: checkpoint was trained with preset {ckpt['config']['name']!r} (digest "
             f"{ckpt['config_digest']}), not {cfg.name!r} ({cfg.digest()}); remove it or rerun with overwrite"
         )

@@ -18,6 +18,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 
 log = logging.getLogger(__name__)
@@ -48,7 +49,7 @@ def select_renderer(layout: SceneLayout, prefer: str = "auto"):
     """
     if prefer != "auto":
         if prefer not in RENDERERS:
-            raise ValueError(f"unknown renderer {prefer!r}; known: auto, {', '.join(RENDERERS)}")
+            raise HistsceneError(f"unknown renderer {prefer!r}; known: auto, {', '.join(RENDERERS)}")
         return RENDERERS[prefer](layout)
     if layout.neural_checkpoint.exists():
         try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout, read_json
 from histscene.review import decisions as dec
 
@@ -23,14 +24,14 @@ def record_decisions(
     """
     both = sorted(set(accept) & set(reject))
     if both:
-        raise ValueError(f"id(s) {both} are both accepted and rejected; nothing was changed")
+        raise HistsceneError(f"id(s) {both} are both accepted and rejected; nothing was changed")
     updates = {i: "accept" for i in accept} | {i: "reject" for i in reject}
     known = dec.registered_ids(layout)
     doc = dec.load(layout)  # raises on an invalid file before anything is changed
     if import_path is not None:
         imported = dec.check(read_json(import_path), str(import_path))
         if imported.get("scene") not in (None, layout.name):
-            raise ValueError(f"{import_path}: decisions are for scene {imported['scene']!r}, not {layout.name!r}")
+            raise HistsceneError(f"{import_path}: decisions are for scene {imported['scene']!r}, not {layout.name!r}")
         person = {k: v for k, v in imported["decisions"].items() if v["by"] == "person"}
         dec.check_ids(person, known, str(import_path))
         for image_id, entry in person.items():

@@ -17,6 +17,7 @@ import datetime as _dt
 import logging
 from pathlib import Path
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout, read_json, write_json
 
 log = logging.getLogger(__name__)
@@ -38,32 +39,32 @@ def empty(scene: str) -> dict:
 def check(data, where: str) -> dict:
     """Validate a decisions document; raise ValueError naming ``where``, the entry and the field."""
     if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a JSON object, got {type(data).__name__}")
+        raise HistsceneError(f"{where}: expected a JSON object, got {type(data).__name__}")
     if data.get("format") != FORMAT:
-        raise ValueError(f"{where}: field 'format' is {data.get('format')!r}, expected {FORMAT!r}")
+        raise HistsceneError(f"{where}: field 'format' is {data.get('format')!r}, expected {FORMAT!r}")
     decisions = data.get("decisions")
     if not isinstance(decisions, dict):
-        raise ValueError(f"{where}: field 'decisions' must be an object of image id -> decision")
+        raise HistsceneError(f"{where}: field 'decisions' must be an object of image id -> decision")
     unknown_top = set(data) - {"format", "scene", "decisions"}
     if unknown_top:
-        raise ValueError(f"{where}: unknown field(s) {sorted(unknown_top)}")
+        raise HistsceneError(f"{where}: unknown field(s) {sorted(unknown_top)}")
     for image_id, entry in decisions.items():
         at = f"{where}: decisions[{image_id!r}]"
         if not isinstance(entry, dict):
-            raise ValueError(f"{at}: expected an object, got {type(entry).__name__}")
+            raise HistsceneError(f"{at}: expected an object, got {type(entry).__name__}")
         if entry.get("decision") not in DECISIONS:
-            raise ValueError(f"{at}.decision is {entry.get('decision')!r}; expected one of {DECISIONS}")
+            raise HistsceneError(f"{at}.decision is {entry.get('decision')!r}; expected one of {DECISIONS}")
         if entry.get("by") not in DECIDERS:
-            raise ValueError(f"{at}.by is {entry.get('by')!r}; expected one of {DECIDERS}")
+            raise HistsceneError(f"{at}.by is {entry.get('by')!r}; expected one of {DECIDERS}")
         if not isinstance(entry.get("at"), str):
-            raise ValueError(f"{at}.at must be an ISO timestamp string")
+            raise HistsceneError(f"{at}.at must be an ISO timestamp string")
         try:
             _dt.datetime.fromisoformat(entry["at"].replace("Z", "+00:00"))
         except ValueError:
-            raise ValueError(f"{at}.at {entry['at']!r} is not an ISO timestamp") from None
+            raise HistsceneError(f"{at}.at {entry['at']!r} is not an ISO timestamp") from None
         extra = set(entry) - {"decision", "by", "at", "reason"}
         if extra:
-            raise ValueError(f"{at}: unknown field(s) {sorted(extra)}")
+            raise HistsceneError(f"{at}: unknown field(s) {sorted(extra)}")
     return data
 
 
@@ -79,7 +80,7 @@ def check_ids(ids, known: set[str], where: str) -> None:
     """Raise ValueError listing ids that are not registered historic images of the scene."""
     unknown = sorted(set(ids) - known)
     if unknown:
-        raise ValueError(
+        raise HistsceneError(
             f"{where}: unknown image id(s) {unknown} (not registered historic images of this scene); "
             "nothing was changed"
         )
@@ -91,7 +92,7 @@ def apply_person(doc: dict, updates: dict[str, str], reason: str | None = None, 
     at = at or now_utc()
     for image_id, decision in updates.items():
         if decision not in DECISIONS:
-            raise ValueError(f"decision for {image_id!r} is {decision!r}; expected one of {DECISIONS}")
+            raise HistsceneError(f"decision for {image_id!r} is {decision!r}; expected one of {DECISIONS}")
         entry = {"decision": decision, "by": "person", "at": at}
         if reason:
             entry["reason"] = reason

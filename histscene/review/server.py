@@ -14,6 +14,7 @@ import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 from histscene.review import decisions as dec
 from histscene.review.page import page_data, render_page
@@ -75,7 +76,7 @@ def make_server(layout: SceneLayout, port: int = 8765) -> ThreadingHTTPServer:
                 body = json.loads(self.rfile.read(length))
                 updates = body["decisions"]
                 if not isinstance(updates, dict) or not all(v in dec.DECISIONS for v in updates.values()):
-                    raise ValueError("'decisions' must map image ids to 'accept' or 'reject'")
+                    raise HistsceneError("'decisions' must map image ids to 'accept' or 'reject'")
             except (ValueError, KeyError, TypeError) as err:
                 self._json(HTTPStatus.BAD_REQUEST, {"error": f"bad request: {err}"})
                 return

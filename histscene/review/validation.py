@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from histscene.errors import HistsceneError
 from histscene.geometry import Pose
 from histscene.layout import SceneLayout, atomic_path, write_parquet
 from histscene.review import decisions as dec
@@ -84,7 +85,7 @@ def _camera(model: str, width: int, height: int, params):
 
     cam = pycolmap.Camera(model=model, width=int(width), height=int(height), params=[float(p) for p in params])
     if not cam.verify_params():
-        raise ValueError(f"params {list(params)} do not fit camera_model {model} ({cam.params_info})")
+        raise HistsceneError(f"params {list(params)} do not fit camera_model {model} ({cam.params_info})")
     return cam
 
 
@@ -116,7 +117,7 @@ def load_queries(layout: SceneLayout, rec, config: ValidateConfig) -> tuple[list
     missing_cols = {"image_id", "status", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "camera_model", "width",
                     "height", "params"} - set(reg.columns)  # fmt: skip
     if missing_cols:
-        raise ValueError(f"{layout.registration}: missing column(s) {sorted(missing_cols)}")
+        raise HistsceneError(f"{layout.registration}: missing column(s) {sorted(missing_cols)}")
     by_stem = {Path(img.name).stem: img for img in rec.images.values() if img.has_pose}
     hist_paths = _manifest_paths(layout, "historic")
     queries, problems = [], []
@@ -127,7 +128,7 @@ def load_queries(layout: SceneLayout, rec, config: ValidateConfig) -> tuple[list
             params = json.loads(row.params) if isinstance(row.params, str) else list(row.params)
             pose = Pose.from_qt([row.qw, row.qx, row.qy, row.qz], [row.tx, row.ty, row.tz])
             if not np.isfinite(pose.matrix()).all():
-                raise ValueError("pose columns qw..tz are not finite")
+                raise HistsceneError("pose columns qw..tz are not finite")
             camera = _camera(row.camera_model, row.width, row.height, params)
         except (ValueError, TypeError, RuntimeError) as err:  # pycolmap raises on a wrong parameter count
             problems.append(
@@ -241,7 +242,7 @@ def read_rgb(path: Path) -> np.ndarray:
         raise FileNotFoundError(f"{path}: image file is missing")
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise ValueError(f"{path}: not a readable image")
+        raise HistsceneError(f"{path}: not a readable image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -250,7 +251,7 @@ def check_image(q: Query, image_rgb: np.ndarray, renderer, rec_xyz: np.ndarray, 
     cam = q.camera
     if image_rgb.shape[:2] != (cam.height, cam.width):
         # the registration stored the size of the file; a different file means the entry is stale
-        raise ValueError(
+        raise HistsceneError(
             f"image {q.image_id}: file is {image_rgb.shape[1]}x{image_rgb.shape[0]} px but the registration "
             f"says {cam.width}x{cam.height} px"
         )

@@ -17,6 +17,8 @@ import importlib
 
 import pandas as pd
 
+from histscene.errors import HistsceneError
+
 # The manifest schema (docs/CONTRACTS.md#manifests): column -> pandas dtype, in the documented order.
 MANIFEST_COLUMNS: dict[str, str] = {
     "image_id": "string", "role": "string", "source": "string", "source_id": "string", "path": "string",
@@ -51,5 +53,5 @@ SOURCES: dict[str, str] = {
 def get_source(kind: str):
     """The module implementing a source kind."""
     if kind not in SOURCES:
-        raise ValueError(f"unknown source kind {kind!r}; known: {', '.join(SOURCES)}")
+        raise HistsceneError(f"unknown source kind {kind!r}; known: {', '.join(SOURCES)}")
     return importlib.import_module(SOURCES[kind])

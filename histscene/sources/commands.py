@@ -8,6 +8,7 @@ from collections import Counter
 import pandas as pd
 
 from histscene.config import get_scene_config
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 from histscene.sources import get_source
 from histscene.sources.base import CREDENTIALS, check_credentials
@@ -25,7 +26,7 @@ def fetch_manifests(scene_name: str, *, root=None, dry_run: bool = False, overwr
     layout = SceneLayout.of(scene.name, root)
     remote = [s for s in scene.sources if s.kind in REMOTE]
     if not remote:
-        raise ValueError(f"scene {scene.name!r} has no remote source ({', '.join(REMOTE)})")
+        raise HistsceneError(f"scene {scene.name!r} has no remote source ({', '.join(REMOTE)})")
     if any(s.kind in CREDENTIALS for s in remote):
         check_credentials(scene)
     out = {}

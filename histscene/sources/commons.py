@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from histscene.config import SceneConfig, SourceConfig
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 from histscene.sources import base
 from histscene.sources.filters import parse_year, strip_html
@@ -82,7 +83,7 @@ def check_categories(client: HttpClient, url: str, names: list[str]) -> None:
                 if page.get("missing") or page.get("invalid"):
                     missing.append(page.get("title"))
     if missing:
-        raise ValueError(
+        raise HistsceneError(
             f"Commons category/categories {missing} do not exist; check the spelling at "
             "https://commons.wikimedia.org/wiki/Special:Categories"
         )
@@ -221,7 +222,7 @@ def ingest(
     where = f"scene {scene.name!r} sources[kind=commons].options"
     opts: CommonsOptions = base.parse_options(CommonsOptions, source, where)
     if not opts.categories and not opts.searches:
-        raise ValueError(f"{where}: give categories and/or searches")
+        raise HistsceneError(f"{where}: give categories and/or searches")
     base.check_credentials(scene)
     url = opts.base_url or API_URL
     client = HttpClient(opts.http)

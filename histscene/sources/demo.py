@@ -11,6 +11,7 @@ import pandas as pd
 
 from histscene.config import SceneConfig, SourceConfig
 from histscene.demo.generate import PRESETS, generate
+from histscene.errors import HistsceneError
 from histscene.layout import ROLES, SceneLayout
 from histscene.sources import manifest_frame
 
@@ -21,14 +22,14 @@ def _options(source: SourceConfig) -> dict:
     opts = {"preset": "default", "seed": 0}
     for key, value in source.options.items():
         if key not in OPTIONS:
-            raise ValueError(f"demo source: unknown option {key!r}; known: {', '.join(OPTIONS)}")
+            raise HistsceneError(f"demo source: unknown option {key!r}; known: {', '.join(OPTIONS)}")
         if OPTIONS[key] is int and (isinstance(value, bool) or not isinstance(value, int)):
-            raise ValueError(f"demo source: option 'seed' must be an integer, got {value!r}")
+            raise HistsceneError(f"demo source: option 'seed' must be an integer, got {value!r}")
         if OPTIONS[key] is str and not isinstance(value, str):
-            raise ValueError(f"demo source: option {key!r} must be a string, got {value!r}")
+            raise HistsceneError(f"demo source: option {key!r} must be a string, got {value!r}")
         opts[key] = value
     if opts["preset"] not in PRESETS:
-        raise ValueError(f"demo source: unknown preset {opts['preset']!r}; known: {', '.join(PRESETS)}")
+        raise HistsceneError(f"demo source: unknown preset {opts['preset']!r}; known: {', '.join(PRESETS)}")
     return opts
 
 

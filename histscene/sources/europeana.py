@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from histscene.config import SceneConfig, SourceConfig
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 from histscene.sources import base
 from histscene.sources.download import safe_id
@@ -71,7 +72,7 @@ def search(client: HttpClient, opts: EuropeanaOptions, key: str, query: str, yea
     elif opts.send_key_as == "query":
         params["wskey"] = key
     else:
-        raise ValueError(f"europeana option send_key_as must be 'header' or 'query', got {opts.send_key_as!r}")
+        raise HistsceneError(f"europeana option send_key_as must be 'header' or 'query', got {opts.send_key_as!r}")
     items: list[dict] = []
     seen_cursors = set()
     while True:
@@ -137,7 +138,7 @@ def ingest(
     where = f"scene {scene.name!r} sources[kind=europeana].options"
     opts: EuropeanaOptions = base.parse_options(EuropeanaOptions, source, where)
     if not opts.queries:
-        raise ValueError(f"{where}.queries is empty: give at least one search query")
+        raise HistsceneError(f"{where}.queries is empty: give at least one search query")
     base.check_credentials(scene)
     key = env_credential(opts.key_env, service="Europeana", where_to_get=KEY_URL)
     client = HttpClient(opts.http, secrets=[key])

@@ -24,6 +24,7 @@ from urllib.parse import urlsplit
 import requests
 
 from histscene import __version__
+from histscene.errors import HistsceneError
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,7 @@ RETRY_STATUS = frozenset({429, 500, 502, 503, 504})  # transient by RFC 9110 / t
 SECRET_QUERY_KEYS = ("access_token", "wskey", "api_key", "apikey", "key", "token")
 
 
-class SourceError(ValueError):
+class SourceError(HistsceneError):
     """A remote source failed in a way the user must see; the message never contains a secret.
 
     A ValueError so that the command line prints it as a user-facing error (no traceback).
@@ -52,7 +53,7 @@ class TransientError(SourceError):
         self.retry_after_s = retry_after_s
 
 
-class MissingCredentialError(ValueError):
+class MissingCredentialError(HistsceneError):
     """A source needs a key from the environment that is not set."""
 
 
@@ -107,7 +108,7 @@ class RateLimiter:
 
     def __init__(self, rate: float):
         if rate <= 0:
-            raise ValueError(f"requests_per_second must be positive, got {rate}")
+            raise HistsceneError(f"requests_per_second must be positive, got {rate}")
         self.interval = 1.0 / rate
         self._next: dict[str, float] = {}
         self._lock = threading.Lock()

@@ -21,6 +21,7 @@ import pandas as pd
 
 from histscene.build.images import IMAGE_SUFFIXES, sha256_file
 from histscene.config import SceneConfig, SourceConfig, from_dict
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout, atomic_path
 
 log = logging.getLogger("histscene.sources.local")
@@ -53,10 +54,10 @@ def list_images(folder: Path, role: str) -> list[Path]:
     if not folder.exists():
         raise FileNotFoundError(f"{role} folder {folder} does not exist")
     if not folder.is_dir():
-        raise ValueError(f"{role} folder {folder} is not a folder")
+        raise HistsceneError(f"{role} folder {folder} is not a folder")
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
-        raise ValueError(f"{role} folder {folder} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+        raise HistsceneError(f"{role} folder {folder} holds no images ({', '.join(IMAGE_SUFFIXES)})")
     return files
 
 
@@ -78,7 +79,7 @@ def read_gps(path: Path) -> pd.DataFrame:
     try:
         df = pd.read_csv(path)
     except Exception as err:  # pandas raises several types for malformed CSV
-        raise ValueError(f"GPS file {path}: not a readable CSV ({err})") from err
+        raise HistsceneError(f"GPS file {path}: not a readable CSV ({err})") from err
     lower = {c.lower().strip(): c for c in df.columns}
     out = pd.DataFrame()
     for canon, names in _ALIASES.items():
@@ -87,7 +88,7 @@ def read_gps(path: Path) -> pd.DataFrame:
             out[canon] = df[col]
     for need in ("image", "lat", "lon"):
         if need not in out:
-            raise ValueError(f"GPS file {path}: no {need!r} column (accepted names: {', '.join(_ALIASES[need])})")
+            raise HistsceneError(f"GPS file {path}: no {need!r} column (accepted names: {', '.join(_ALIASES[need])})")
     out["image"] = out["image"].astype(str).map(lambda s: Path(s).name)
     if "compass_deg" in out:  # "225:270": a frame cut somewhere in that heading range (no single heading)
         out["heading_range"] = out["compass_deg"].map(_heading_range)
@@ -97,7 +98,7 @@ def read_gps(path: Path) -> pd.DataFrame:
     bad = out[out["lat"].isna() | out["lon"].isna() | ~out["lat"].between(-90, 90) | ~out["lon"].between(-180, 180)]
     if len(bad):
         rows = ", ".join(f"line {i + 2} ({r.image})" for i, r in bad.head(5).iterrows())
-        raise ValueError(f"GPS file {path}: invalid lat/lon at {rows}")
+        raise HistsceneError(f"GPS file {path}: invalid lat/lon at {rows}")
     return out
 
 
@@ -110,13 +111,15 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
     for role in roles:
         folder = getattr(opts, role)
         if folder is None:
-            raise ValueError(f"scene {scene.name}: the local source needs a {role} folder (--{role} DIR)")
+            raise HistsceneError(f"scene {scene.name}: the local source needs a {role} folder (--{role} DIR)")
         out_dir = layout.images_dir(role)
         out_dir.mkdir(parents=True, exist_ok=True)
         for src in list_images(Path(folder), role):
             image_id = f"local-{safe_id(src.stem)}"
             if image_id in seen:
-                raise ValueError(f"two images map to the same id {image_id!r}: {seen[image_id]} and {src}; rename one")
+                raise HistsceneError(
+                    f"two images map to the same id {image_id!r}: {seen[image_id]} and {src}; rename one"
+                )
             seen[image_id] = src
             dst = out_dir / f"{image_id}{src.suffix.lower()}"
             if overwrite or not dst.exists() or dst.stat().st_size != src.stat().st_size:
@@ -146,7 +149,7 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
                 + (" ..." if len(unmatched) > 5 else "")
             )
         if not set(gps["image"]) & known:
-            raise ValueError(f"GPS file {opts.gps}: no row matches any contemporary image file name")
+            raise HistsceneError(f"GPS file {opts.gps}: no row matches any contemporary image file name")
         gps = gps.drop_duplicates("image").set_index("image")
         for col in ("lat", "lon", "alt", "compass_deg"):
             if col in gps:

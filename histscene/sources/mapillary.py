@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from histscene.config import SceneConfig, SourceConfig
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 from histscene.sources import base
 from histscene.sources.download import safe_id
@@ -66,7 +67,7 @@ def tiles(bbox: tuple[float, float, float, float], max_area: float) -> list[tupl
 
     x0, y0, x1, y1 = bbox
     if not (x0 < x1 and y0 < y1):
-        raise ValueError(f"impossible bounding box {list(bbox)}: need min_lon < max_lon and min_lat < max_lat")
+        raise HistsceneError(f"impossible bounding box {list(bbox)}: need min_lon < max_lon and min_lat < max_lat")
     w, h = x1 - x0, y1 - y0
     n = max(1, math.ceil(math.sqrt(w * h / max_area)))
     while (w / n) * (h / n) >= max_area:
@@ -192,7 +193,7 @@ def ingest(
     client = HttpClient(opts.http, secrets=[token])
     if opts.bbox is not None:
         if len(opts.bbox) != 4:
-            raise ValueError(f"{where}.bbox must be [min_lon, min_lat, max_lon, max_lat], got {opts.bbox}")
+            raise HistsceneError(f"{where}.bbox must be [min_lon, min_lat, max_lon, max_lat], got {opts.bbox}")
         bbox = tuple(float(v) for v in opts.bbox)
     elif opts.radius_m is not None:
         bbox = base.radius_bbox(scene.origin.lat, scene.origin.lon, opts.radius_m)
