@@ -60,6 +60,7 @@ class SceneLayout:
 
     @property
     def log(self) -> Path:
+        """Text: histscene's and COLMAP's log lines of every `histscene build` (appended; -v prints them instead)."""
         return self.dir / "build.log"
 
     # --- ingest

@@ -1,4 +1,9 @@
-"""The local source: own folders with and without GPS, and its bad-input messages."""
+"""The local source: own folders with and without GPS, and its bad-input messages; the ingest stage's checks
+(nothing left behind by a refused first check, no usable historic photo, byte-identical copies, GPS counts)."""
+
+import json
+import logging
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -6,7 +11,10 @@ import pytest
 from PIL import Image
 
 from histscene.build import ingest
+from histscene.build.pipeline import build
 from histscene.build.run import local_scene_config
+from histscene.cli import main
+from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
 
 
@@ -28,7 +36,7 @@ def test_without_gps(folders):
     cfg = local_scene_config("mine", contemporary=folders / "c", historic=folders / "h", gps=None)
     layout = SceneLayout(folders / "root" / "mine")
     summary = ingest.run(scene=cfg, layout=layout)
-    assert summary == {"rejected": 0, "contemporary": 3, "historic": 2}
+    assert summary == {"rejected": 0, "duplicates": 0, "contemporary": 3, "historic": 2}
     c = pd.read_parquet(layout.manifest("contemporary"))
     assert c["lat"].isna().all()
     assert list(c["image_id"]) == ["local-a", "local-b", "local-c"]
@@ -87,8 +95,70 @@ def test_truncated_image_is_rejected_with_its_name(folders):
     layout = SceneLayout(folders / "r" / "m")
     summary = ingest.run(scene=cfg, layout=layout)
     assert summary["contemporary"] == 2 and summary["rejected"] == 2
-    import json
-
     rejected = json.loads(layout.ingest_report.read_text())["rejected"]
     assert {r["image_id"] for r in rejected} == {"local-b", "local-empty"}
     assert any("truncated" in r["reason"] for r in rejected)
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_a_gps_file_matching_no_image_leaves_no_scene_folder(folders, capsys):
+    gps = folders / "gps.csv"
+    gps.write_text("image,lat,lon\nnope.jpg,46.5,6.6\n")
+    root = folders / "root"
+    argv = ["build", "mine", "--root", str(root), "--contemporary", str(folders / "c"), "--historic"]
+    assert main([*argv, str(folders / "h"), "--gps", str(gps)]) == 2
+    err = capsys.readouterr().err
+    assert "no row matches any contemporary image" in err and "Traceback" not in err
+    assert not (root / "mine").exists()  # no config.toml, no copied images
+    # the same for a folder that does not exist
+    assert main([*argv, str(folders / "missing")]) == 2
+    assert "historic folder" in capsys.readouterr().err and not (root / "mine").exists()
+
+
+def test_no_readable_historic_photo_stops_at_ingest(folders):
+    for p in (folders / "h").iterdir():
+        _truncate(p)
+    cfg = local_scene_config("mine", contemporary=folders / "c", historic=folders / "h", gps=None)
+    layout = SceneLayout(folders / "root" / "mine")
+    with pytest.raises(HistsceneError, match=r"no usable historic image among 2 \(see .*rejected.json\)"):
+        build(cfg, layout, stages=["ingest", "reconstruct"])
+    assert not layout.stage_marker("ingest").exists() and not layout.sfm_dir.exists()
+    rejected = json.loads(layout.ingest_report.read_text())["rejected"]
+    assert {r["image_id"] for r in rejected} == {"local-old_1", "local-old2"}
+
+
+def test_the_gps_warning_counts_usable_images_only(folders, caplog):
+    gps = folders / "gps.csv"
+    gps.write_text("image,lat,lon\na.jpg,46.5,6.6\nb.jpg,46.5001,6.6001\n")
+    _truncate(folders / "c" / "c.png")  # the one image without a position is unusable: no warning
+    cfg = local_scene_config("mine", contemporary=folders / "c", historic=folders / "h", gps=gps)
+    with caplog.at_level(logging.WARNING):
+        summary = ingest.run(scene=cfg, layout=SceneLayout(folders / "r1" / "mine"))
+    assert summary["contemporary"] == 2 and summary["rejected"] == 1
+    assert "position" not in caplog.text  # neither "no position" nor "no GPS position"
+    caplog.clear()
+    write_images(folders / "c", ["d.jpg", "e.jpg"], seed=5)  # two usable images without a position
+    with caplog.at_level(logging.WARNING):
+        ingest.run(scene=cfg, layout=SceneLayout(folders / "r2" / "mine"))
+    assert "2 of 4 usable contemporary image(s) of source local have no GPS position" in caplog.text
+
+
+def test_byte_identical_files_count_once(folders):
+    shutil.copyfile(folders / "c" / "a.jpg", folders / "c" / "z-copy.jpg")
+    shutil.copyfile(folders / "h" / "old2.jpg", folders / "h" / "old2-again.jpg")
+    cfg = local_scene_config("mine", contemporary=folders / "c", historic=folders / "h", gps=None)
+    layout = SceneLayout(folders / "root" / "mine")
+    summary = ingest.run(scene=cfg, layout=layout)
+    assert summary == {"rejected": 2, "duplicates": 2, "contemporary": 3, "historic": 2}
+    c = pd.read_parquet(layout.manifest("contemporary"))
+    assert list(c["image_id"]) == ["local-a", "local-b", "local-c"] and c["sha256"].is_unique
+    h = pd.read_parquet(layout.manifest("historic"))
+    assert list(h["image_id"]) == ["local-old2", "local-old_1"]  # the first id in sorted order is kept
+    rejected = {r["image_id"]: r for r in json.loads(layout.ingest_report.read_text())["rejected"]}
+    assert rejected["local-z-copy"]["duplicate_of"] == "local-a"
+    assert rejected["local-old2-again"]["duplicate_of"] == "local-old2"
+    assert "byte-identical" in rejected["local-z-copy"]["reason"]

@@ -2,17 +2,22 @@
 stage with it; `plan` (build --dry-run, status) says which stages would run and why.
 
 The stages here are recording stand-ins for the real modules: what is tested is the pipeline's bookkeeping
-(fingerprints, markers, invalidation) with the real stage declarations and the real scene config."""
+(fingerprints, markers, invalidation) with the real stage declarations and the real scene config. Also: the
+scene log takes COLMAP's lines."""
 
 import dataclasses
 import json
+import logging
+import os
+import subprocess
+import sys
 import types
 from pathlib import Path
 
 import pytest
 
 from histscene.build import pipeline
-from histscene.build.pipeline import STAGE_INPUTS, STAGES, build, plan
+from histscene.build.pipeline import STAGE_INPUTS, STAGES, build, plan, scene_log
 from histscene.config import ConfigError, get_scene_config
 from histscene.layout import SceneLayout
 
@@ -152,3 +157,20 @@ def test_every_declared_input_exists():
             if path == "build.validate" and "validate" not in build_fields:
                 continue  # validate runs with ValidateConfig's defaults until [build.validate] exists
             assert pipeline._config_value(data, path) is not pipeline._MISSING, f"{stage}: {path}"
+
+
+def test_colmap_lines_go_to_the_scene_log(tmp_path, capfd):
+    path = tmp_path / "scene" / "build.log"
+    worker = "import pycolmap; pycolmap.logging.info('a line of a worker process')"
+    with scene_log(path):
+        os.write(2, b"native stderr line\n")
+        subprocess.run([sys.executable, "-c", worker], check=True)
+        logging.getLogger("histscene.test").warning("a histscene message")
+        print("to the terminal", file=sys.stderr)
+    os.write(2, b"after the build\n")
+    text = path.read_text()
+    assert "native stderr line" in text and "a line of a worker process" in text and "a histscene message" in text
+    err = capfd.readouterr().err
+    assert "to the terminal" in err and "after the build" in err
+    assert "native stderr line" not in err and "a line of a worker process" not in err
+    assert "to the terminal" not in text

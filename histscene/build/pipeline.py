@@ -17,7 +17,9 @@ import hashlib
 import importlib
 import json
 import logging
+import os
 import resource
+import sys
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -195,7 +197,7 @@ def plan(
         if only and stage not in only:
             continue
         reasons = ["--overwrite"] if overwrite else _stale_reasons(layout, stage, inputs[stage])
-        if earlier is not None:
+        if earlier is not None and reasons != ["not run yet"]:
             reasons.append(f"an earlier stage ({earlier}) runs")
         marker = layout.stage_marker(stage)
         finished = None
@@ -266,6 +268,58 @@ def quiet_colmap(verbose: bool = False) -> None:
     pycolmap.logging.minloglevel = 0 if verbose else 2
 
 
+def check_inputs(scene: SceneConfig, steps: list[StagePlan]) -> None:
+    """Run the up-front check of every stage that will run (a stage module's optional ``check(*, scene)``,
+    e.g. ingest's: the sources' folders and files), before anything is written."""
+    for step in steps:
+        module = _load_stage(step.stage) if step.run else None
+        if hasattr(module, "check"):
+            module.check(scene=scene)
+
+
+@contextlib.contextmanager
+def scene_log(path: Path, *, verbose: bool = False):
+    """Send what native code writes to stderr (COLMAP's glog lines, also from worker processes, libjpeg's
+    warnings) and histscene's own log lines to the scene's log file ``path``; the terminal keeps histscene's
+    messages. With ``verbose`` nothing is redirected and COLMAP logs everything to the terminal."""
+    import pycolmap
+
+    if verbose:
+        pycolmap.logging.minloglevel = 0
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    package = logging.getLogger("histscene")
+    sys.stderr.flush()
+    saved_fd = os.dup(2)
+    terminal = os.fdopen(os.dup(2), "w", buffering=1, encoding="utf-8", errors="backslashreplace")
+    old_stderr = sys.stderr
+    streams = [h for h in logging.getLogger().handlers if getattr(h, "stream", None) is old_stderr]
+    log_fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+    try:
+        os.dup2(log_fd, 2)
+        sys.stderr = terminal
+        for h in streams:
+            h.setStream(terminal)
+        package.addHandler(handler)
+        pycolmap.logging.minloglevel = 0  # every COLMAP line, into the file
+        yield
+    finally:
+        pycolmap.logging.minloglevel = 2
+        package.removeHandler(handler)
+        handler.close()
+        for h in streams:
+            h.setStream(old_stderr)
+        sys.stderr = old_stderr
+        terminal.flush()
+        os.dup2(saved_fd, 2)
+        for fd in (saved_fd, log_fd):
+            os.close(fd)
+        terminal.close()
+
+
 def build(
     scene: SceneConfig,
     layout: SceneLayout,
@@ -273,18 +327,31 @@ def build(
     stages: list[str] | None = None,
     overwrite: bool = False,
     only: list[str] | None = None,
+    log_file: bool = False,
 ) -> list[StageResult]:
     """Run the scene's build stages in order; skip those whose inputs are unchanged since they finished.
 
     ``stages`` defaults to ``scene.build.stages``; ``only`` restricts the run to a subset (still in order);
-    ``overwrite`` reruns the selected stages even when done. Which stages run is :func:`plan`'s answer.
+    ``overwrite`` reruns the selected stages even when done. Which stages run is :func:`plan`'s answer. The
+    stages' up-front checks run before the scene folder is made, so a build refused there leaves no folder.
+    ``log_file``: COLMAP's and histscene's log lines go to ``layout.log`` (:func:`scene_log`) instead of the
+    terminal, unless debug logging is on.
     """
     stages = _check_stages(scene, stages, only)
     steps = plan(scene, layout, stages=stages, overwrite=overwrite, only=only)
-    quiet_colmap(log.isEnabledFor(logging.DEBUG))
+    check_inputs(scene, steps)
+    verbose = log.isEnabledFor(logging.DEBUG)
+    quiet_colmap(verbose)
     layout.dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(layout.config) as tmp:
         tmp.write_text(dump_toml(scene))
+    with scene_log(layout.log, verbose=verbose) if log_file else contextlib.nullcontext():
+        return _run_steps(scene, layout, stages, steps, overwrite=overwrite)
+
+
+def _run_steps(
+    scene: SceneConfig, layout: SceneLayout, stages: list[str], steps: list[StagePlan], *, overwrite: bool
+) -> list[StageResult]:
     results: list[StageResult] = []
     reran = False
     for step in steps:

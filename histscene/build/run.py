@@ -131,8 +131,8 @@ def build_scene(
     """
     cfg, layout = configure_scene(scene, root=root, **overrides)
     t0 = time.perf_counter()
-    print(f"histscene build {cfg.name} -> {layout.dir}")
-    results = build(cfg, layout, stages=stages, overwrite=overwrite, only=only)
+    print(f"histscene build {cfg.name} -> {layout.dir} (COLMAP's log: {layout.log.name} there; all of it here with -v)")
+    results = build(cfg, layout, stages=stages, overwrite=overwrite, only=only, log_file=True)
     total = time.perf_counter() - t0
     print()
     print(f"{'stage':<12} {'time (s)':>9} {'peak RSS (MiB)':>15}")

@@ -102,18 +102,26 @@ def read_gps(path: Path) -> pd.DataFrame:
     return out
 
 
-def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, overwrite: bool = False) -> pd.DataFrame:
+@dataclass(kw_only=True)
+class LocalFile:
+    role: str  # contemporary | historic
+    src: Path  # the user's file
+    image_id: str  # local-<safe stem>
+
+
+def _collect(scene: SceneConfig, source: SourceConfig) -> tuple[LocalOptions, list[LocalFile], pd.DataFrame | None]:
+    """The source's options, its files and its GPS table, with every check that needs no copy: the folders
+    exist and hold images, ids are unique, the GPS file is readable and at least one row names a contemporary
+    file. Raises HistsceneError / FileNotFoundError naming the folder or file."""
     opts = from_dict(LocalOptions, dict(source.options), f"scene {scene.name}: sources[local].options")
     roles = ("contemporary", "historic") if source.role == "both" else (source.role,)
     gps = read_gps(Path(opts.gps)) if opts.gps else None
-    rows = []
+    files: list[LocalFile] = []
     seen: dict[str, Path] = {}
     for role in roles:
         folder = getattr(opts, role)
         if folder is None:
             raise HistsceneError(f"scene {scene.name}: the local source needs a {role} folder (--{role} DIR)")
-        out_dir = layout.images_dir(role)
-        out_dir.mkdir(parents=True, exist_ok=True)
         for src in list_images(Path(folder), role):
             image_id = f"local-{safe_id(src.stem)}"
             if image_id in seen:
@@ -121,35 +129,50 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
                     f"two images map to the same id {image_id!r}: {seen[image_id]} and {src}; rename one"
                 )
             seen[image_id] = src
-            dst = out_dir / f"{image_id}{src.suffix.lower()}"
-            if overwrite or not dst.exists() or dst.stat().st_size != src.stat().st_size:
-                with atomic_path(dst) as tmp:
-                    shutil.copyfile(src, tmp)
-            rows.append(
-                {
-                    "image_id": image_id,
-                    "role": role,
-                    "source": "local",
-                    "source_id": src.name,
-                    "path": layout.rel(dst),
-                    "url": src.resolve().as_uri(),
-                    "title": src.stem,
-                    "sha256": sha256_file(dst),
-                }
-            )
-    frame = pd.DataFrame(rows)
+            files.append(LocalFile(role=role, src=src, image_id=image_id))
     if gps is not None:
-        contemporary = frame[frame["role"] == "contemporary"]
-        known = set(contemporary["source_id"])
+        known = {f.src.name for f in files if f.role == "contemporary"}
         unmatched = sorted(set(gps["image"]) - known)
+        if not set(gps["image"]) & known:
+            raise HistsceneError(f"GPS file {opts.gps}: no row matches any contemporary image file name")
         if unmatched:
             log.warning(
                 f"GPS file {opts.gps}: {len(unmatched)} row(s) match no contemporary image and are ignored: "
                 + ", ".join(unmatched[:5])
                 + (" ..." if len(unmatched) > 5 else "")
             )
-        if not set(gps["image"]) & known:
-            raise HistsceneError(f"GPS file {opts.gps}: no row matches any contemporary image file name")
+    return opts, files, gps
+
+
+def check(*, scene: SceneConfig, source: SourceConfig) -> None:
+    """Fail before anything is written when the folders or the GPS file cannot be used (see ``_collect``)."""
+    _collect(scene, source)
+
+
+def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, overwrite: bool = False) -> pd.DataFrame:
+    opts, files, gps = _collect(scene, source)
+    rows = []
+    for f in files:
+        out_dir = layout.images_dir(f.role)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        dst = out_dir / f"{f.image_id}{f.src.suffix.lower()}"
+        if overwrite or not dst.exists() or dst.stat().st_size != f.src.stat().st_size:
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(f.src, tmp)
+        rows.append(
+            {
+                "image_id": f.image_id,
+                "role": f.role,
+                "source": "local",
+                "source_id": f.src.name,
+                "path": layout.rel(dst),
+                "url": f.src.resolve().as_uri(),
+                "title": f.src.stem,
+                "sha256": sha256_file(dst),
+            }
+        )
+    frame = pd.DataFrame(rows)
+    if gps is not None:
         gps = gps.drop_duplicates("image").set_index("image")
         for col in ("lat", "lon", "alt", "compass_deg"):
             if col in gps:
@@ -168,7 +191,5 @@ def ingest(*, scene: SceneConfig, source: SourceConfig, layout: SceneLayout, ove
                     extra["heading_range_deg"] = rng
                 extras.append(json.dumps(extra) if extra else None)
             frame["extra"] = extras
-        missing = contemporary["source_id"][~contemporary["source_id"].isin(gps.index)]
-        if len(missing):
-            log.warning(f"GPS file {opts.gps}: no position for {len(missing)} contemporary image(s)")
+    # the images without a position are counted by the ingest stage, after it has set the unusable files apart
     return frame
