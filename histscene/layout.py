@@ -44,6 +44,15 @@ class SceneLayout:
     def name(self) -> str:
         return self.dir.name
 
+    def require(self) -> SceneLayout:
+        """This layout, after checking that its scene folder exists (HistsceneError naming it otherwise)."""
+        if not self.dir.is_dir():
+            raise HistsceneError(
+                f"scene {self.name!r} does not exist: no scene folder {self.dir} (check the name and --root, or "
+                f"build it first: histscene build {self.name})"
+            )
+        return self
+
     # --- configuration and bookkeeping
     @property
     def config(self) -> Path:

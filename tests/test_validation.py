@@ -443,3 +443,32 @@ def test_a_loadable_neural_renderer_is_used_and_recorded(validated, monkeypatch)
     finally:
         layout.neural_checkpoint.unlink()
     validate_poses(layout, config=ValidateConfig(modern_sample=3))  # back to sparse for the other tests
+
+
+def test_a_replaced_or_truncated_image_is_checked_again(tmp_path):
+    """The reuse key holds the image's bytes; a truncated file is refused with its name, not scored."""
+    layout = build_scene(tmp_path)
+    first = validate_poses(layout, config=ValidateConfig(modern_sample=3))
+    before = pd.read_parquet(layout.validation).set_index("image_id")
+    assert before.loc["demo-h001", "status"] == "ok"
+    path = layout.images_dir("historic") / "demo-h000.jpg"
+    cv2.imwrite(str(path), cv2.imread(str(path))[:, ::-1])  # another photo, same size: mirrored
+    jpeg = layout.images_dir("historic") / "demo-h001.jpg"
+    data = jpeg.read_bytes()
+    jpeg.write_bytes(data[: len(data) // 2])
+    summary = validate_poses(layout, config=ValidateConfig(modern_sample=3))
+    assert summary["reused"] == first["images"] - 4  # the two changed files, the missing one, the bad entry
+    after = pd.read_parquet(layout.validation).set_index("image_id")
+    assert after.loc["demo-h000", "key"] != before.loc["demo-h000", "key"]
+    assert after.loc["demo-h000", "grad_ncc"] < before.loc["demo-h000", "grad_ncc"] - 0.1  # no longer the true view
+    assert after.loc["demo-h001", "status"] == "unreadable"
+    assert str(jpeg) in after.loc["demo-h001", "message"] and "truncated" in after.loc["demo-h001", "message"]
+    assert summary["not_checkable"]["demo-h001"] == "unreadable"
+
+
+def test_a_misspelt_scene_is_named(tmp_path, capsys):
+    assert cli_main(["validate-poses", "synht", "--root", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "scene 'synht' does not exist" in err and "ENU model" not in err
+    assert cli_main(["review", "synht", "--root", str(tmp_path)]) == 2
+    assert "scene 'synht' does not exist" in capsys.readouterr().err

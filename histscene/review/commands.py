@@ -49,7 +49,7 @@ def _validate(args) -> int:
 def _review(args) -> int:
     from histscene.layout import SceneLayout
 
-    layout = SceneLayout.of(args.scene, args.root)
+    layout = SceneLayout.of(args.scene, args.root).require()
     if args.serve:
         from histscene.review.server import serve
 
@@ -72,7 +72,7 @@ def _table3(args) -> int:
     from histscene.layout import SceneLayout
     from histscene.review.table3 import table3_rows, to_latex, to_markdown
 
-    rows = table3_rows([SceneLayout.of(s, args.root) for s in args.scenes], historic=args.historic)
+    rows = table3_rows([SceneLayout.of(s, args.root).require() for s in args.scenes], historic=args.historic)
     md, tex = to_markdown(rows), to_latex(rows)
     if args.out:
         from histscene.layout import atomic_path

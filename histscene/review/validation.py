@@ -17,6 +17,8 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from histscene.build.images import check_image as check_file
+from histscene.build.images import sha256_file
 from histscene.errors import HistsceneError
 from histscene.geometry import Pose
 from histscene.layout import SceneLayout, atomic_path, write_parquet
@@ -237,9 +239,11 @@ def undistort_to_pinhole(image: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; FileNotFoundError / ValueError naming the file."""
+    """An image file as (H, W, 3) uint8 RGB; FileNotFoundError / ImageError naming the file (a truncated file
+    is refused: OpenCV alone would fill its missing part with grey)."""
     if not Path(path).exists():
         raise FileNotFoundError(f"{path}: image file is missing")
+    check_file(Path(path))  # the full decode that notices a truncated file
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise HistsceneError(f"{path}: not a readable image")
@@ -338,6 +342,7 @@ def validate_poses(layout: SceneLayout, *, config: ValidateConfig | None = None,
 
     config = config or ValidateConfig()
     t0 = time.perf_counter()
+    layout.require()
     if not layout.enu_model_dir.is_dir():
         raise FileNotFoundError(f"{layout.enu_model_dir}: no ENU model (run the reconstruct and align stages first)")
     rec = pycolmap.Reconstruction(str(layout.enu_model_dir))
@@ -353,7 +358,9 @@ def validate_poses(layout: SceneLayout, *, config: ValidateConfig | None = None,
         previous = {r["image_id"]: r for r in old.to_dict("records")}
     rows, reused = [], 0
     for q in tqdm(queries, desc=f"validate-poses {layout.name}", unit="image", disable=None):
-        key = f"{q.pose_digest()}-{renderer.name}-{digest}"
+        # the image's bytes are part of the key: a replaced file is checked again
+        content = sha256_file(q.path)[:12] if q.path is not None and Path(q.path).is_file() else "none"
+        key = f"{q.pose_digest()}-{renderer.name}-{digest}-{content}"
         old = previous.get(q.image_id)
         names = {
             "overlay_points": layout.rel(layout.overlays_dir / f"{q.image_id}_points.png"),
@@ -369,6 +376,7 @@ def validate_poses(layout: SceneLayout, *, config: ValidateConfig | None = None,
             image = read_rgb(q.path)
             row = check_image(q, image, renderer, rec_xyz, config)
         except (FileNotFoundError, ValueError) as err:
+            log.warning("validate-poses %s: %s: %s", layout.name, q.image_id, err)
             rows.append(base | {"status": "unreadable" if Path(q.path).exists() else "missing_image",
                                 "message": str(err)})  # fmt: skip
             continue
