@@ -162,3 +162,12 @@ def test_byte_identical_files_count_once(folders):
     assert rejected["local-z-copy"]["duplicate_of"] == "local-a"
     assert rejected["local-old2-again"]["duplicate_of"] == "local-old2"
     assert "byte-identical" in rejected["local-z-copy"]["reason"]
+
+
+def test_a_file_in_both_roles_stays_in_both_with_a_warning(folders, caplog):
+    shutil.copyfile(folders / "c" / "a.jpg", folders / "h" / "a-print.jpg")
+    cfg = local_scene_config("mine", contemporary=folders / "c", historic=folders / "h", gps=None)
+    with caplog.at_level(logging.WARNING):
+        summary = ingest.run(scene=cfg, layout=SceneLayout(folders / "root" / "mine"))
+    assert summary["duplicates"] == 0 and summary["historic"] == 3
+    assert "local-a and local-a-print are the same file as contemporary and as historic image" in caplog.text

@@ -33,13 +33,18 @@ def test_pano_id_reaches_the_manifest_and_groups_frames(tmp_path):
     ).to_csv(tmp_path / "gps.csv", index=False)
     cfg = local_scene_config("mine", contemporary=tmp_path / "c", historic=tmp_path / "h", gps=tmp_path / "gps.csv")
     layout = SceneLayout(tmp_path / "root" / "mine")
-    ingest.run(scene=cfg, layout=layout)
+    summary = ingest.run(scene=cfg, layout=layout)
+    assert summary["duplicates"] == 1  # f4 is set apart at ingest: every figure counts distinct images
+    rejected = json.loads(layout.ingest_report.read_text())["rejected"]
+    assert [(r["image_id"], r["duplicate_of"]) for r in rejected] == [("local-f4", "local-f3")]
     c = pd.read_parquet(layout.manifest("contemporary")).sort_values("source_id")
-    assert [json.loads(e)["pano_id"] for e in c["extra"]] == ["A", "A", "B", "B", "B"]
-    assert np.isnan(c["compass_deg"].iloc[3]) and c["compass_deg"].iloc[4] == 90
+    assert [json.loads(e)["pano_id"] for e in c["extra"]] == ["A", "A", "B", "B"]
+    assert np.isnan(c["compass_deg"].iloc[3]) and c["compass_deg"].iloc[2] == 0
     groups = pano_groups(c)
     paths = list(c["path"])
-    assert groups[paths[0]] == groups[paths[1]] != groups[paths[2]] == groups[paths[4]]
-    assert duplicate_primary(c) == {paths[4]: paths[3]}
+    assert groups[paths[0]] == groups[paths[1]] != groups[paths[2]] == groups[paths[3]]
+    assert duplicate_primary(c) == {}
+    copy = c.iloc[[3]].assign(path="images/contemporary/local-f4.png")  # a manifest written before ingest did this
+    assert duplicate_primary(pd.concat([c, copy])) == {"images/contemporary/local-f4.png": paths[3]}
     h = pd.read_parquet(layout.manifest("historic"))
     assert h["extra"].isna().all()  # historic photos have no panorama

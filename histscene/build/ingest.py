@@ -32,28 +32,33 @@ def check(*, scene: SceneConfig) -> None:
 
 
 def _set_apart_duplicates(rows: pd.DataFrame, layout: SceneLayout) -> tuple[pd.DataFrame, list[dict]]:
-    """Byte-identical files (same SHA-256) count once: the first image id in sorted order is kept, the others
-    are listed with ``duplicate_of``."""
+    """Byte-identical files (same SHA-256) of one role count once: the first image id in sorted order is kept,
+    the others are listed with ``duplicate_of``. A file given as both contemporary and historic stays in both,
+    with a warning (a historic photo identical to a model frame would register trivially)."""
     missing = rows["sha256"].isna() if "sha256" in rows else pd.Series(True, index=rows.index)
     if "sha256" not in rows:
         rows["sha256"] = None
     for i in rows.index[missing]:
         rows.loc[i, "sha256"] = sha256_file(layout.abs(rows.loc[i, "path"]))
     order = rows.sort_values("image_id", kind="stable")
-    first = order.drop_duplicates("sha256")
-    kept_by_sha = dict(zip(first["sha256"], first["image_id"], strict=True))
+    first = order.drop_duplicates(["role", "sha256"])
+    kept_by_sha = {(r.role, r.sha256): r.image_id for r in first.itertuples()}
     dups = order[~order.index.isin(first.index)]
     rejected = [
         {
             "image_id": r.image_id,
             "path": r.path,
-            "reason": f"byte-identical to {kept_by_sha[r.sha256]} (SHA-256 {r.sha256[:12]}…): counted once",
-            "duplicate_of": kept_by_sha[r.sha256],
+            "reason": f"byte-identical to {kept_by_sha[r.role, r.sha256]} (SHA-256 {r.sha256[:12]}…): counted once",
+            "duplicate_of": kept_by_sha[r.role, r.sha256],
         }
         for r in dups.itertuples()
     ]
     for r in rejected:
         log.warning(f"ingest: skipping {r['image_id']}: {r['reason']}")
+    both = first.groupby("sha256")["role"].nunique()
+    for sha in both[both > 1].index:
+        ids = sorted(first.loc[first["sha256"] == sha, "image_id"])
+        log.warning(f"ingest: {' and '.join(ids)} are the same file as contemporary and as historic image")
     return rows.drop(index=dups.index), rejected
 
 
