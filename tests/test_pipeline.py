@@ -64,7 +64,11 @@ def _with_learned_keypoints_doubled(reg):
 
 def _register_field_reconstruct_does_not_read(reg) -> str:
     """A number field of [build.register] that only the register stage reads."""
-    read_by_reconstruct = {p.split(".")[-1] for p in STAGE_INPUTS["reconstruct"]["config"] if p.startswith("build.")}
+    paths = [
+        *STAGE_INPUTS["reconstruct"]["config"],
+        *(p for *_, ps in STAGE_INPUTS["reconstruct"]["config_if"] for p in ps),
+    ]
+    read_by_reconstruct = {p.split(".")[-1] for p in paths if p.startswith("build.")}
     for f in dataclasses.fields(reg):
         value = getattr(reg, f.name)
         numeric = isinstance(value, int | float) and not isinstance(value, bool)
@@ -83,12 +87,18 @@ def test_a_second_build_runs_nothing(ran, scene_and_layout):
 
 
 def test_learned_matching_settings_rerun_reconstruct(ran, scene_and_layout):
-    """reconstruct matches the contemporary frames with the register stage's learned-matcher settings."""
+    """With learned features, reconstruct matches the contemporary frames with the register stage's
+    learned-matcher settings; with SIFT it does not read them."""
     scene, layout = scene_and_layout
+    scene.build.reconstruct = dataclasses.replace(scene.build.reconstruct, features="aliked-lightglue")
     _run(scene, layout, ran)
     scene.build.register = _with_learned_keypoints_doubled(scene.build.register)
     assert _reasons(scene, layout, "reconstruct") == ["config build.register.learned changed"]
     assert _run(scene, layout, ran) == ALL[ALL.index("reconstruct") :]
+    scene.build.reconstruct = dataclasses.replace(scene.build.reconstruct, features="sift")
+    _run(scene, layout, ran)
+    scene.build.register = _with_learned_keypoints_doubled(scene.build.register)
+    assert _run(scene, layout, ran) == ALL[ALL.index("register") :]
 
 
 def test_a_register_only_setting_leaves_reconstruct_done(ran, scene_and_layout):
@@ -149,11 +159,12 @@ def test_every_declared_input_exists():
     layout = SceneLayout(Path("/nonexistent"))
     assert list(STAGE_INPUTS) == ALL
     for i, (stage, decl) in enumerate(STAGE_INPUTS.items()):
-        assert set(decl) == {"config", "stages", "files"}
+        assert set(decl) - {"config_if"} == {"config", "stages", "files"}
+        conditional = [(cond, paths) for cond, _, paths in decl.get("config_if", ())]
         assert set(decl["stages"]) <= set(ALL[:i]), stage  # only earlier stages
         for name in decl["files"]:
             assert isinstance(getattr(type(layout), name), property), name
-        for path in decl["config"]:
+        for path in [*decl["config"], *(p for cond, paths in conditional for p in (cond, *paths))]:
             if path == "build.validate" and "validate" not in build_fields:
                 continue  # validate runs with ValidateConfig's defaults until [build.validate] exists
             assert pipeline._config_value(data, path) is not pipeline._MISSING, f"{stage}: {path}"

@@ -48,19 +48,22 @@ STAGES: dict[str, str] = {
 #   keys it reads; a path that names a sub-table not present yet also matches the flat keys that carry its
 #   name as a prefix ("build.register.learned" = the table [build.register.learned], or the
 #   build.register.learned_* keys of a config that keeps them flat);
+# - "config_if" (optional): (path, value, paths): the config paths it reads only while the key at path has
+#   that value;
 # - "stages": the earlier stages whose outputs it reads (their fingerprints are part of its own);
 # - "files": the scene-folder files it reads that no build stage writes (SceneLayout attribute names, hashed
 #   by content), such as the review decisions that `histscene review` edits.
-STAGE_INPUTS: dict[str, dict[str, tuple[str, ...]]] = {
+STAGE_INPUTS: dict[str, dict[str, tuple]] = {
     "ingest": {"config": ("origin", "area", "historic_before_year", "sources"), "stages": (), "files": ()},
     "reconstruct": {
-        "config": (
-            "origin",
-            "build.reconstruct",
-            # learned matching of the contemporary frames (features = "aliked-lightglue") uses these
-            "build.register.features",
-            "build.register.learned",
-            "build.register.verify_max_error_px",
+        "config": ("origin", "build.reconstruct"),
+        # learned matching of the contemporary frames uses the register stage's matcher settings
+        "config_if": (
+            (
+                "build.reconstruct.features",
+                "aliked-lightglue",
+                ("build.register.features", "build.register.learned", "build.register.verify_max_error_px"),
+            ),
         ),
         "stages": ("ingest",),
         "files": (),
@@ -133,6 +136,13 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def _config_paths(data: dict, decl: dict) -> tuple[str, ...]:
+    """The config paths a stage reads with this config: its "config" and the "config_if" paths whose
+    condition holds."""
+    extra = [paths for cond, value, paths in decl.get("config_if", ()) if _config_value(data, cond) == value]
+    return tuple(decl["config"]) + tuple(p for paths in extra for p in paths)
+
+
 def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, dict[str, str]]]:
     """Per stage, the digests of everything it reads: {"config": {path: digest}, "files": {name: digest},
     "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs)."""
@@ -140,7 +150,7 @@ def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, d
     out: dict[str, dict[str, dict[str, str]]] = {}
     for stage, decl in STAGE_INPUTS.items():  # pipeline order: an earlier stage's entry is already there
         out[stage] = {
-            "config": {p: _digest(_config_value(data, p)) for p in decl["config"]},
+            "config": {p: _digest(_config_value(data, p)) for p in _config_paths(data, decl)},
             "files": {name: _file_digest(getattr(layout, name)) for name in decl["files"]},
             "stages": {up: _digest(out[up]) for up in decl["stages"]},
         }
