@@ -83,3 +83,11 @@ def test_a_closed_pipe_is_not_an_error(unbuffered):
         os.close(write_end)
     assert done.returncode == 0
     assert b"BrokenPipeError" not in done.stderr and b"Traceback" not in done.stderr
+
+
+def test_build_dry_run_and_status_write_nothing(tmp_path, capsys):
+    for argv in (["build", "demo-tiny", "--dry-run"], ["status", "demo-tiny"]):
+        assert main([*argv, "--root", str(tmp_path)]) == 0
+        out = capsys.readouterr().out
+        assert "(no scene folder yet)" in out and "ingest       runs: not run yet" in out and "audit" in out
+    assert not list(tmp_path.iterdir())
