@@ -66,9 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"histscene {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(
-            f"histscene {args.command}: interrupted; finished work is kept, rerun to resume", file=sys.stderr
-        )
+        print(f"histscene {args.command}: interrupted; finished work is kept, rerun to resume", file=sys.stderr)
         return 130
 
 

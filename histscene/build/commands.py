@@ -18,12 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "own photos with --contemporary/--historic. Finished stages are skipped; an interrupted build resumes."
         ),
     )
-    p.add_argument(
-        "scene", help="built-in scene name, path to a scene .toml, or a new name with --contemporary"
-    )
-    p.add_argument(
-        "--root", help=f"parent folder of scene folders (default: ${ROOT_ENV} or ./histscene-data)"
-    )
+    p.add_argument("scene", help="built-in scene name, path to a scene .toml, or a new name with --contemporary")
+    p.add_argument("--root", help=f"parent folder of scene folders (default: ${ROOT_ENV} or ./histscene-data)")
     p.add_argument("--overwrite", action="store_true", help="redo the selected stages even when done")
     p.add_argument("--only", nargs="+", choices=list(STAGES), metavar="STAGE", help="run only these stages")
     p.add_argument(
@@ -32,9 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--contemporary", type=Path, help="folder of your contemporary photos (local source)")
     p.add_argument("--historic", type=Path, help="folder of your historic photos (local source)")
-    p.add_argument(
-        "--gps", type=Path, help="CSV of contemporary GPS (image, lat, lon[, alt]); else non-metric"
-    )
+    p.add_argument("--gps", type=Path, help="CSV of contemporary GPS (image, lat, lon[, alt]); else non-metric")
     p.add_argument("--naive", action="store_true", help="register with the plain pipeline (for comparison)")
     p.add_argument(
         "--features", choices=["sift", "aliked-lightglue", "sift+aliked-lightglue"],

@@ -136,13 +136,9 @@ def build(
             continue
         if not overwrite and not reran and is_done(layout, scene, stage):
             marker = read_json(layout.stage_marker(stage))
-            log.info(
-                f"[{i + 1}/{len(stages)}] {stage}: done earlier ({marker.get('seconds', 0):.1f} s), skipped"
-            )
+            log.info(f"[{i + 1}/{len(stages)}] {stage}: done earlier ({marker.get('seconds', 0):.1f} s), skipped")
             results.append(
-                StageResult(
-                    stage=stage, skipped=True, seconds=0.0, peak_rss_mb=0.0, summary=marker["summary"]
-                )
+                StageResult(stage=stage, skipped=True, seconds=0.0, peak_rss_mb=0.0, summary=marker["summary"])
             )
             continue
         log.info(f"[{i + 1}/{len(stages)}] {stage} ...")

@@ -809,9 +809,7 @@ def to_row(image_id: str, rec: dict, frame: str) -> dict:
 FEATURES = ("sift", "aliked-lightglue", "sift+aliked-lightglue")
 
 
-def register_learned(
-    path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float
-) -> dict:
+def register_learned(path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float) -> dict:
     """Register one historic photo with learned features (histscene.build.learned); the record as for SIFT."""
     from histscene.build.learned import correspondences
 
