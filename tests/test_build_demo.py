@@ -177,9 +177,10 @@ def test_matching_in_several_processes_gives_the_matches_of_one(tiny, tmp_path):
 def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, tmp_path):
     """The register stage's learned path end to end (features cached, records, report) on the tiny demo.
 
-    The checkpoints are freshly initialised networks written by the test (no published weights offline), so
-    the matches are arbitrary: what is checked is that the stage loads them, says which weights ran, and keeps
-    every pose to the acceptance rule.
+    The checkpoints are freshly initialised networks written by the test (no published weights offline): the
+    stage loads them, says which weights ran, detects the configured number of keypoints with them, and, since no
+    match of such networks survives the epipolar verification, keeps every photo a failure with its reason and no
+    pose. (The acceptance rule itself is tested on hand-made PnP results in test_registration.py.)
     """
     import dataclasses
 
@@ -205,11 +206,11 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
     assert {w["published"] for w in summary["learned_weights"].values()} == {False}
     assert len(list(layout.learned_features.glob("*.npz"))) >= 20  # the posed contemporary frames, cached
     table = pd.read_parquet(layout.registration)
-    for row in table.itertuples():
-        assert json.loads(row.provenance)["method"].startswith("ALIKED + LightGlue")
-        if row.status == "registered":  # whatever arbitrary matches gave, the rule held
-            assert row.num_inliers >= cfg.build.register.min_inliers
-            assert row.reproj_rmse_px <= cfg.build.register.learned_max_rmse_px
+    assert len(table) == 8 and (table.num_features == 256).all()  # the checkpoint's ALIKED, at learned_max_keypoints
+    assert all(json.loads(p)["method"].startswith("ALIKED + LightGlue") for p in table.provenance)
+    assert (summary["registered"], summary["failed"]) == (0, 8) and (table.status == "failed").all()
+    assert table.failure_reason.str.contains("2D-3D correspondences").all()
+    assert table[["qw", "qx", "qy", "qz", "tx", "ty", "tz"]].isna().all().all()
     # a model whose tracks are learned features of other settings, or SIFT registration on such a model: refused
     report = json.loads(layout.reconstruct_report.read_text())
     report.update(features="aliked-lightglue", learned_matching={"features_tag": "aliked-n16/4096/1600"})

@@ -69,13 +69,14 @@ def write_png(path, img) -> None:
 
 def test_selection_rule_by_hand():
     historic = np.array([[1.0, 0.0], [0.0, 1.0]])  # d_cos = 1 -> threshold 1.5 at alpha 1.5
-    contemporary = np.array([[-1.0, 0.0], [-1.0, -1.0], [2.0, 0.1]])
+    contemporary = np.array([[-1.0, 0.0], [-1.0, -0.8], [2.0, 0.1]])
     sel = select_targets(contemporary, historic, alpha=1.5)
     assert sel.max_historic_distance == pytest.approx(1.0)
     assert sel.threshold == pytest.approx(1.5)
-    # (-1, 0): 2 to e1, 1 to e2; (-1, -1)/sqrt2: 1 + 1/sqrt2 to both; (2, .1): 1 - 2/sqrt(4.01) to e1
-    assert sel.nearest_distance == pytest.approx([1.0, 1 + 2**-0.5, 1 - 2 / 4.01**0.5])
-    assert sel.nearest_index.tolist() == [1, sel.nearest_index[1], 0]
+    # (-1, 0): 2 to e1, 1 to e2; (-1, -.8): 1 + 1/sqrt(1.64) to e1, 1 + .8/sqrt(1.64) to e2; (2, .1): 1 - 2/sqrt(4.01)
+    # to e1
+    assert sel.nearest_distance == pytest.approx([1.0, 1 + 0.8 / 1.64**0.5, 1 - 2 / 4.01**0.5])
+    assert sel.nearest_index.tolist() == [1, 1, 0]
     assert sel.kept.tolist() == [True, False, True]
     assert select_targets(contemporary, historic, alpha=1.0).kept.tolist() == [True, False, True]
     assert select_targets(contemporary, historic, alpha=0.5).kept.tolist() == [False, False, True]

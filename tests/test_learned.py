@@ -221,24 +221,56 @@ def test_weights_are_unpacked_only_when_every_checksum_matches(tmp_path, monkeyp
         learned.install_weights(tmp_path / "ok" / "aliked-n16.pth", tmp_path / "none")
 
 
-def test_verified_match_survives_a_set_that_opencvs_magsac_fails_on():
-    """OpenCV's USAC MAGSAC raises ("!model.empty()") on some near-degenerate 8-match sets (one far point, the
-    others clustered; found by a seeded search, and met on real photographs); the pair then gets plain RANSAC
-    instead of ending the build."""
+def _two_views(rng, inliers: int, outliers: int):
+    """Matches between two views of a facade: ``inliers`` true correspondences, then ``outliers`` wrong ones (the
+    second view's point moved 40-80 px across the roughly horizontal epipolar lines)."""
+    n = inliers + outliers
+    pts = np.c_[rng.uniform(-8, 8, n), 20.0 + rng.uniform(-3, 3, n), rng.uniform(0, 10, n)]
+    a = look_at_cam_from_world(np.array([-3.0, 0.0, 1.6]), np.array([0.0, 20.0, 5.0]))
+    b = look_at_cam_from_world(np.array([3.0, 0.0, 1.6]), np.array([0.0, 20.0, 5.0]))
+    ka, kb = _project(a, pts)[0], _project(b, pts)[0]
+    kb[inliers:, 1] += rng.choice([-1, 1], outliers) * rng.uniform(40, 80, outliers)
+    desc = np.zeros((n, 128), np.float32)
+    return learned.Features(ka, desc, (W, H)), learned.Features(kb, desc, (W, H))
+
+
+class _SameIndex:
+    """A matcher that pairs keypoint i with keypoint i."""
+
+    def match(self, fa, fb):
+        return np.c_[np.arange(len(fa.kp)), np.arange(len(fa.kp))]
+
+
+def test_verified_match_falls_back_to_ransac_when_opencvs_magsac_fails(monkeypatch):
+    """OpenCV's USAC MAGSAC raises ("!model.empty()") on some near-degenerate match sets (met on real
+    photographs); the pair then gets plain RANSAC instead of ending the build, and RANSAC failing too leaves the
+    pair without matches. MAGSAC's failure is simulated, so the test does not depend on which sets a given
+    OpenCV release fails on."""
     import cv2
 
-    rng = np.random.default_rng(1)
-    for _ in range(489):  # the 489th draw of this search is such a set
-        a = np.r_[rng.uniform(600, 700, (1, 2)), rng.uniform(370, 440, (7, 2))]
-        b = np.r_[rng.uniform(50, 100, (1, 2)), rng.uniform(20, 100, (7, 2))]
-    with pytest.raises(cv2.error):
-        cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, 4.0, 0.999, 10000)
+    fa, fb = _two_views(np.random.default_rng(1), inliers=40, outliers=10)
+    found, real = {}, cv2.findFundamentalMat
+    for magsac_fails in (False, True):
+        calls = []
 
-    class EightMatches:
-        def match(self, fa, fb):
-            return np.c_[np.arange(8), np.arange(8)]
+        def find_f(pa, pb, method, *args, calls=calls, magsac_fails=magsac_fails):
+            calls.append(method)
+            if method == cv2.USAC_MAGSAC and magsac_fails:
+                raise cv2.error("simulated MAGSAC failure: !model.empty()")
+            return real(pa, pb, method, *args)
 
-    fa = learned.Features(a, np.zeros((8, 128), np.float32), (700, 700))
-    fb = learned.Features(b, np.zeros((8, 128), np.float32), (700, 700))
-    raw, m = learned.verified_match(EightMatches(), fa, fb, 4.0)
-    assert raw == 8 and m.shape[1] == 2 and len(m) <= 8
+        monkeypatch.setattr(cv2, "findFundamentalMat", find_f)
+        raw, m = learned.verified_match(_SameIndex(), fa, fb, 4.0)
+        monkeypatch.undo()
+        assert raw == 50 and m.shape[1] == 2
+        assert calls == ([cv2.USAC_MAGSAC, cv2.FM_RANSAC] if magsac_fails else [cv2.USAC_MAGSAC])
+        found[magsac_fails] = set(m[:, 0].tolist())
+    # both estimators keep the 40 true correspondences and drop the random ones
+    assert found[False] == found[True] == set(range(40))
+
+    def always_fails(*args):
+        raise cv2.error("simulated failure")
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", always_fails)
+    raw, m = learned.verified_match(_SameIndex(), fa, fb, 4.0)
+    assert raw == 50 and m.shape == (0, 2)

@@ -271,8 +271,9 @@ def test_ray_cache_is_written_with_its_convention_and_in_the_hemisphere(scene):
     assert (dots > 0.5).all()
     np.testing.assert_array_equal(cache.origins, cache.points[cache.point_index])
     assert ((cache.colours >= 0) & (cache.colours <= 1)).all()
-    lo, hi = (np.array(cache.params["checkpoint"]["step"]),) * 2
-    assert lo == hi == get_preset("tiny").steps
+    # the cache says which checkpoint it was drawn from: the scene's trained model, at its last step
+    _, meta = load_model(layout, "cpu")
+    assert cache.params["checkpoint"] == meta and meta["step"] == get_preset("tiny").steps
 
 
 def test_ray_cache_is_deterministic_from_its_seed(scene):

@@ -7,6 +7,7 @@ import json
 import cv2
 import numpy as np
 import pandas as pd
+import pycolmap
 import pytest
 
 from histscene.build.register import PointIndex, acceptance, propagate, solve_pose
@@ -183,6 +184,23 @@ def test_acceptance_rule_refuses_each_failure_reason():
     assert any("above the ground" in r for r in acceptance(bad, cfg, metric=True, ground_z=0.0))
 
 
+def test_a_pose_looking_at_the_sky_is_refused():
+    """A metric pose whose optical axis points more than 60° above the horizon is refused (a photo of a landmark
+    is not taken looking at the sky: such a pose is a PnP solution through the wrong side of the points); up to
+    that bound it is kept."""
+    cfg = RegisterConfig()
+    centre = np.array([0.0, 0, 1.6])
+    for elevation_deg, refused in ((0, False), (59, False), (61, True), (80, True)):
+        e = np.radians(elevation_deg)
+        pose = _look(centre, centre + 10 * np.array([0.0, np.cos(e), np.sin(e)]))
+        rec = _rec(qvec_wxyz=pose.qvec_wxyz.tolist(), tvec=pose.translation.tolist())
+        reasons = acceptance(rec, cfg, metric=True, ground_z=0.0)
+        if refused:
+            assert len(reasons) == 1 and "above the horizon" in reasons[0], (elevation_deg, reasons)
+        else:
+            assert reasons == [], (elevation_deg, reasons)
+
+
 def test_the_rmse_bound_is_in_the_pixels_the_features_were_detected_in():
     """A scan stored at 2048 px whose features were detected at 1024 px is judged like the same scan at 1024 px."""
     from histscene.build.register import feature_scale
@@ -343,7 +361,6 @@ def test_cam_from_enu_heading_looks_along_the_heading():
 
 
 def test_write_pano_rigs_groups_frames_with_heading_rotations(tmp_path):
-    pycolmap = pytest.importorskip("pycolmap")
     db_path = tmp_path / "database.db"
     db = pycolmap.Database.open(db_path)
     names = ["p0.jpg", "p1.jpg", "p2.jpg", "q0.jpg", "q1.jpg", "lone.jpg"]

@@ -1,7 +1,7 @@
 """The review page in a real headless Chromium: click accept / reject, save, read the decisions file back.
 
-Needs Debian's ``chromium`` and ``chromium-driver`` and the ``selenium`` package; skipped (with the reason)
-when they are absent.
+Needs Debian's ``chromium`` and ``chromium-driver`` (skipped, with the reason, when they are absent) and the
+``selenium`` package of the ``dev`` extra (imported plainly: a missing package is a broken install, not a skip).
 """
 
 from __future__ import annotations
@@ -12,6 +12,11 @@ import threading
 from pathlib import Path
 
 import pytest
+from selenium import webdriver
+from selenium.webdriver.chrome.service import Service
+from selenium.webdriver.common.by import By
+from selenium.webdriver.support import expected_conditions as ec
+from selenium.webdriver.support.ui import WebDriverWait
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_validation import build_scene  # noqa: E402  (the synthetic scene builder lives there)
@@ -23,7 +28,6 @@ from histscene.review.validation import ValidateConfig, validate_poses  # noqa: 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
-selenium = pytest.importorskip("selenium", reason="selenium is not installed (pip install selenium)")
 pytestmark = pytest.mark.skipif(
     not (CHROMIUM and CHROMEDRIVER),
     reason="chromium / chromedriver absent (apt-get install -y chromium chromium-driver)",
@@ -32,9 +36,6 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture
 def browser(tmp_path):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
     for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -65,18 +66,12 @@ def served(tmp_path):
 
 def _click(browser, css: str) -> None:
     """Scroll the element to the middle of the window (clear of the sticky header) and click it."""
-    from selenium.webdriver.common.by import By
-
     el = browser.find_element(By.CSS_SELECTOR, css)
     browser.execute_script("arguments[0].scrollIntoView({block: 'center'})", el)
     el.click()
 
 
 def test_click_save_and_read_back(browser, served):
-    from selenium.webdriver.common.by import By
-    from selenium.webdriver.support import expected_conditions as ec
-    from selenium.webdriver.support.ui import WebDriverWait
-
     layout, url = served
     before = dec.load(layout)["decisions"]
     assert before["demo-h001"]["by"] == "prescreen"
