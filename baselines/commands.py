@@ -22,6 +22,12 @@ def register(sub) -> None:
     pub.add_argument("--root", help="parent folder of scene folders")
     pub.add_argument("--split", default="test")
     pub.add_argument("--only", nargs="+", metavar="NAME", help="these baselines only")
+    pub.add_argument(
+        "--truth",
+        default="auto",
+        choices=["auto", "exact", "pipeline"],
+        help="truth that scores them: auto (default) = the exact truth where the scene has one (the demo)",
+    )
     pub.add_argument("-o", "--out", type=Path, default=Path("leaderboards"), help="leaderboard folder")
     pub.set_defaults(func=_publish)
     p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
@@ -50,6 +56,8 @@ def _publish(args) -> int:
     from baselines.publish import publish
     from histscene.layout import SceneLayout
 
-    result = publish(SceneLayout.of(args.scene, args.root), args.out, names=args.only, split=args.split)
+    result = publish(
+        SceneLayout.of(args.scene, args.root), args.out, names=args.only, split=args.split, truth=args.truth
+    )
     print(f"leaderboard written to {args.out}: {', '.join(result['files'])}")
     return 0

@@ -1,6 +1,6 @@
 """Run every reference baseline on a built scene, score each, and write the leaderboard folder.
 
-    histscene baseline publish demo --out leaderboards
+    histscene baseline publish demo --out leaderboards      # on the demo: scored against its exact truth
 
 writes ``<out>/summaries/<baseline>/{summary.json, per_query.csv}`` (the evaluator's outputs, kept so the
 tables can be rebuilt with ``histscene leaderboard <out>/summaries/*/summary.json --out <out>``) and the tables
@@ -18,8 +18,18 @@ from histscene.layout import SceneLayout
 log = logging.getLogger("baselines.publish")
 
 
-def publish(layout: SceneLayout, out_dir: Path, *, names: list[str] | None = None, split: str = "test") -> dict:
-    """Run ``names`` (default: every baseline) on the scene and build the leaderboard in ``out_dir``."""
+def publish(
+    layout: SceneLayout,
+    out_dir: Path,
+    *,
+    names: list[str] | None = None,
+    split: str = "test",
+    truth: str = "auto",
+) -> dict:
+    """Run ``names`` (default: every baseline) on the scene and build the leaderboard in ``out_dir``.
+
+    truth: which truth scores them ("auto": the exact truth where the scene has one, i.e. on the demo).
+    """
     from histscene.evaluation import evaluate
     from histscene.evaluation.leaderboard import build_leaderboard
 
@@ -29,7 +39,9 @@ def publish(layout: SceneLayout, out_dir: Path, *, names: list[str] | None = Non
     for name in names:
         pred = run_baseline(name, layout, split=split)
         result_dir = out_dir / "summaries" / name
-        evaluate(pred, root=layout.dir.parent, scene=layout.name, split=split, out_dir=result_dir)
+        s = evaluate(pred, root=layout.dir.parent, scene=layout.name, split=split, out_dir=result_dir, truth=truth)
         summaries.append(result_dir / "summary.json")
-        log.info(f"publish: {name} scored -> {result_dir}")
+        log.info(f"publish: {name} scored against the {s['scenes'][layout.name]['truth']} truth -> {result_dir}")
+        for w in s["warnings"]:
+            log.warning(w)
     return build_leaderboard(summaries, out_dir)

@@ -27,6 +27,9 @@ BASELINES: dict[str, str] = {
     "retrieval": "baselines.retrieval:predict",  # pose of the most similar contemporary image (global descriptor)
     "sift_pnp": "baselines.sift_pnp:predict",  # SIFT matches to the sparse model + PnP-RANSAC
 }
+# baselines that ARE the ground-truth pipeline (the build's registration): their predictions carry metadata
+# "ground_truth_pipeline": true, and the evaluator marks their score on that pipeline's own truth circular
+GROUND_TRUTH_PIPELINE: frozenset[str] = frozenset({"sift_pnp"})
 
 
 @dataclass(kw_only=True)
@@ -65,6 +68,8 @@ def run_baseline(name: str, layout: SceneLayout, *, split: str = "test", out: Pa
     out = Path(out) if out else layout.dir / "predictions" / f"{name}.json"
     metadata = {"baseline": name, "scene": layout.name, "split": split, "wall_time_s": round(seconds, 2)}
     metadata.update(result.metadata)
+    if name in GROUND_TRUTH_PIPELINE:
+        metadata["ground_truth_pipeline"] = True
     write_predictions(out, name, result.poses, metadata=metadata, reasons=result.reasons, extras=result.extras)
     n_ok = sum(p is not None for p in result.poses.values())
     log.info(f"baseline {name}: {n_ok}/{len(result.poses)} queries localised in {seconds:.1f} s -> {out}")

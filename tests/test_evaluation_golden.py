@@ -22,7 +22,7 @@ GOLDEN = Path(__file__).parent / "fixtures" / "eval_golden"
 def _same(expected, got, where: str) -> None:
     if isinstance(expected, dict):
         for k, v in expected.items():
-            if k == "ground_truth":  # an absolute path where the fixture was written
+            if k in ("ground_truth", "comparison"):  # a path where the fixture was written; wording
                 continue
             assert k in got, f"{where}.{k} missing"
             _same(v, got[k], f"{where}.{k}")

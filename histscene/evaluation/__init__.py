@@ -9,7 +9,7 @@ Public API::
 See docs/EVALUATION.md for the predictions format, the metrics and the output files.
 """
 
-from histscene.evaluation.evaluate import evaluate, format_summary
+from histscene.evaluation.evaluate import evaluate
 from histscene.evaluation.predictions import (
     FORMAT,
     Predictions,
@@ -18,6 +18,7 @@ from histscene.evaluation.predictions import (
     parse_predictions,
     write_predictions,
 )
+from histscene.evaluation.report import format_summary
 from histscene.evaluation.thresholds import DEFAULT_THRESHOLDS, EVALUATOR_VERSION, Thresholds
 
 __all__ = [

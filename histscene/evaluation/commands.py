@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
+import os
+import sys
+from pathlib import Path
 
 
 def register(sub) -> None:
@@ -11,13 +14,32 @@ def register(sub) -> None:
         "eval",
         help="score a predictions file against a split's ground truth",
         description="Validate and score a histscene-predictions/1 file (cam_from_world, quaternion w,x,y,z, "
-        "scene ENU frame, metres). Writes summary.json and per_query.csv to --out.",
+        "scene ENU frame, metres). Writes summary.json and per_query.csv to --out (default: the folder "
+        "<predictions stem>-eval next to the predictions file).",
     )
     p.add_argument("predictions", help="predictions JSON (format histscene-predictions/1)")
     p.add_argument("--root", default=None, help="parent folder of the scene folders (default: $HISTSCENE_ROOT)")
     p.add_argument("--scene", default=None, help="score this scene only (default: every scene in the file)")
     p.add_argument("--split", default="test", help="ground-truth split (default: test)")
-    p.add_argument("--out", default=None, help="folder for summary.json and per_query.csv")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="folder for summary.json and per_query.csv (default: <predictions stem>-eval/ "
+        "next to the predictions file)",
+    )
+    p.add_argument(
+        "--truth",
+        default="auto",
+        choices=["auto", "exact", "pipeline"],
+        help="which truth scores a scene: auto (default) = the exact truth where the scene has one (the demo: "
+        "gt/<split>-exact.json), else the pipeline's ground truth gt/<split>.json; exact; pipeline",
+    )
+    p.add_argument(
+        "--sigma-k",
+        type=float,
+        default=None,
+        help="judge a query at a threshold only where threshold >= k * sigma of its ground truth (default 3)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary JSON instead of the table")
     p.set_defaults(func=_eval)
 
@@ -57,21 +79,50 @@ Queries absent from the input are simply missing (they count as failures when sc
     p.set_defaults(func=_convert)
 
 
-def _eval(args) -> int:
-    from histscene.evaluation import evaluate, format_summary
+def default_out_dir(predictions: str | os.PathLike) -> Path:
+    """Where ``histscene eval`` writes without --out: ``<predictions stem>-eval/`` next to the file."""
+    p = Path(predictions)
+    return p.parent / f"{p.stem}-eval"
 
-    summary = evaluate(args.predictions, root=args.root, scene=args.scene, split=args.split, out_dir=args.out)
-    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
-    if args.out:
-        print(f"\nwrote {args.out}/summary.json and {args.out}/{summary['per_query']}")
+
+def _eval(args) -> int:
+    from histscene.evaluation import DEFAULT_THRESHOLDS, evaluate, format_summary
+    from histscene.evaluation.text import dumps_strict, terminal
+
+    th = DEFAULT_THRESHOLDS
+    if args.sigma_k is not None:
+        if not (args.sigma_k >= 0 and args.sigma_k < float("inf")):
+            raise ValueError(f"--sigma-k {args.sigma_k}: must be a finite number >= 0")
+        th = dataclasses.replace(th, sigma_k=args.sigma_k)
+    out = Path(args.out) if args.out is not None else default_out_dir(args.predictions)
+    summary = evaluate(
+        args.predictions, root=args.root, scene=args.scene, split=args.split, out_dir=out, thresholds=th,
+        truth=args.truth,
+    )  # fmt: skip
+    if args.json:  # stdout is the JSON alone; the warnings (also inside it) go to stderr
+        for w in summary["convention_warnings"] + summary["warnings"]:
+            print(f"warning: {terminal(w)}", file=sys.stderr)
+        _print(dumps_strict(summary))
+    else:
+        _print(f"{format_summary(summary)}\n\nwrote {out / 'summary.json'} and {out / summary['per_query']}")
     return 0
+
+
+def _print(text: str) -> None:
+    """Print to stdout; a reader that closed the pipe early (``| head -1``) ends the output quietly."""
+    try:
+        print(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python's own flush at exit must not fail again
 
 
 def _leaderboard(args) -> int:
     from histscene.evaluation.leaderboard import build_leaderboard
 
     res = build_leaderboard(args.summaries, args.out, plots=not args.no_plots)
-    print("\n".join(f"wrote {args.out}/{f}" for f in res["files"]))
+    _print("\n".join(f"wrote {args.out}/{f}" for f in res["files"]))
     return 0
 
 

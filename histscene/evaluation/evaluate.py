@@ -3,6 +3,10 @@
 Pooling: "pooled" concatenates the queries of every evaluated scene (each query weighs the same, a
 micro-average). Translation metrics are pooled over metric scenes only (model units of different scenes
 cannot be added); rotation metrics and coverage over all scenes.
+
+Truth: each scene is scored against its exact truth where it has one (the demo), else against the pipeline's
+ground truth (``truth="auto"``); a submission made by the ground-truth pipeline itself (metadata
+``"ground_truth_pipeline": true``) scored on that pipeline's truth is marked circular.
 """
 
 from __future__ import annotations
@@ -18,7 +22,14 @@ import pandas as pd
 from histscene import __version__
 from histscene.evaluation import metrics
 from histscene.evaluation.groundtruth import GroundTruth, load_ground_truth
-from histscene.evaluation.predictions import EXTRAS, Predictions, PredictionsError, load_predictions
+from histscene.evaluation.predictions import (
+    EXTRAS,
+    Predictions,
+    PredictionsError,
+    load_predictions,
+    valid_scene_name,
+)
+from histscene.evaluation.text import write_json_strict
 from histscene.evaluation.thresholds import (
     CONVENTION_MIN_GAIN_DEG,
     CONVENTION_MIN_QUERIES,
@@ -28,7 +39,7 @@ from histscene.evaluation.thresholds import (
     Thresholds,
 )
 from histscene.geometry import quat_wxyz_to_matrix
-from histscene.layout import atomic_path, write_json
+from histscene.layout import atomic_path
 
 SUMMARY_FORMAT = "histscene-eval-summary/1"
 SUMMARY_FILE = "summary.json"
@@ -37,6 +48,15 @@ POOLING = (
     "micro-average: all queries of all evaluated scenes together, each query weighted equally; "
     "translation metrics over metric scenes only"
 )
+RECALL_DENOMINATOR = (
+    "the queries judged at each threshold (judged_* counts them): every query of the split, except where its "
+    "ground truth gives a sigma larger than threshold / sigma_k; failed and missing judged queries count as misses"
+)
+CIRCULAR_KEY = "ground_truth_pipeline"  # metadata flag of a submission made by the ground-truth pipeline itself
+TRUTH_NOTES = {
+    "exact": "the scene's exact truth (demo only: its true poses)",
+    "pipeline": "the dataset's ground truth (poses registered by the build pipeline)",
+}
 
 
 def evaluate(
@@ -47,14 +67,18 @@ def evaluate(
     split: str = "test",
     out_dir: str | os.PathLike | None = None,
     thresholds: Thresholds = DEFAULT_THRESHOLDS,
+    truth: str = "auto",
 ) -> dict:
     """Score a predictions file against the ground truth of ``split``; return the summary dict.
 
     scene: evaluate this scene only (other scenes' entries are ignored and counted); default: every scene
     named in the predictions. out_dir: where ``summary.json`` and ``per_query.csv`` are written (nothing is
-    written when None). Raises PredictionsError / ValueError / FileNotFoundError on bad input.
+    written when None). truth: "auto" (exact truth where a scene has one), "exact" or "pipeline".
+    Raises PredictionsError / ValueError / FileNotFoundError on bad input.
     """
     path = Path(predictions_path)
+    if scene is not None and not valid_scene_name(scene):
+        raise ValueError(f"scene name {scene!r}: must be [A-Za-z0-9._-] and not '.' or '..'")
     pred = load_predictions(path)
     scenes = [scene] if scene else pred.scenes
     if not scenes:
@@ -63,47 +87,78 @@ def evaluate(
     problems: list[str] = []
     for name in scenes:
         try:
-            gts[name] = load_ground_truth(name, root=root, split=split)
+            gts[name] = load_ground_truth(name, root=root, split=split, truth=truth)
         except ValueError as err:
             problems.append(str(err))
     if problems:
         raise PredictionsError(str(path), problems)
     index = {qid: i for i, qid in enumerate(pred.ids)}
-    ignored = [q for q in pred.ids if q.split("/", 1)[0] not in gts]
-    for qid in pred.ids:
+    in_scope = [q.split("/", 1)[0] in gts for q in pred.ids]
+    for qid, keep in zip(pred.ids, in_scope, strict=True):
         sc = qid.split("/", 1)[0]
-        if sc in gts and qid not in set_of(gts[sc]):
+        if keep and qid not in set_of(gts[sc]):
             close = difflib.get_close_matches(qid, gts[sc].ids, n=1, cutoff=0.6)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             problems.append(f"predictions[{qid!r}]: not a query of scene {sc!r} split {split!r}{hint}")
+            if len(problems) > 25:
+                break
     if problems:
         raise PredictionsError(str(path), problems)
-    matched = sum(1 for q in pred.ids if q.split("/", 1)[0] in gts)
+    matched = sum(in_scope)
     if matched == 0:
         raise PredictionsError(
             str(path),
             [f"no entry matches a query of {', '.join(scenes)} (split {split!r}): nothing to score"],
         )
 
+    circular_flag = pred.metadata.get(CIRCULAR_KEY) is True
     rows = []
     per_scene: dict[str, dict] = {}
-    pooled_t, pooled_r, warnings_out = [], [], []
+    pooled_parts: dict[str, list] = {"t": [], "r": [], "st": [], "sr": []}
+    warnings_out, other_warnings = [], []
     for name, gt in gts.items():
-        res = _score_scene(pred, index, gt)
-        s = metrics.score_errors(res["t"], res["r"], thresholds)
+        res = _score_scene(pred, index, gt, thresholds)
+        n = len(gt.ids)
+        st = gt.sigma_center if gt.sigma_center is not None else np.full(n, np.nan)
+        sr = gt.sigma_rotation_deg if gt.sigma_rotation_deg is not None else np.full(n, np.nan)
+        s = metrics.score_errors(
+            res["t"], res["r"], thresholds, sigma_t=gt.sigma_center, sigma_r_deg=gt.sigma_rotation_deg
+        )
         s.update(res["counts"])
         s["dataset_version"] = gt.dataset_version
         s["metric"] = gt.metric
         s["translation_units"] = gt.units
         s["ground_truth"] = gt.path
+        s["truth"] = gt.truth
+        s["circular"] = circular_flag and gt.truth == "pipeline"
+        s["sigma"] = _sigma_counts(gt)
         s["convention_check"] = res["guard"]
         if res["guard"]["warning"]:
             warnings_out.append(f"scene {name}: {res['guard']['warning']}")
+        if s["circular"]:
+            other_warnings.append(
+                f"CIRCULAR: scene {name}: {pred.method!r} is the pipeline that made this ground truth "
+                f"({gt.path}); its score against it measures agreement with itself, not accuracy"
+                + ("" if gt.truth == "exact" else "; score it against an exact truth where one exists")
+            )
         per_scene[name] = s
-        pooled_r.append(res["r"])
-        pooled_t.append(res["t"] if gt.metric else np.full_like(res["t"], np.nan))
-        rows.append(res["frame"].assign(translation_units=gt.units))
-    pooled = metrics.score_errors(np.concatenate(pooled_t), np.concatenate(pooled_r), thresholds)
+        pooled_parts["r"].append(res["r"])
+        pooled_parts["t"].append(res["t"] if gt.metric else np.full_like(res["t"], np.nan))
+        pooled_parts["st"].append(st)
+        pooled_parts["sr"].append(sr)
+        rows.append(res["frame"])
+    only = next(iter(per_scene.values()))
+    if len(gts) == 1 and only["metric"]:  # the pooled queries are the scene's: the same numbers
+        pooled = {k: only[k] for k in metrics.SCORE_KEYS}
+    else:
+        cat = {k: np.concatenate(v) for k, v in pooled_parts.items()}
+        pooled = metrics.score_errors(
+            cat["t"],
+            cat["r"],
+            thresholds,
+            sigma_t=None if np.isnan(cat["st"]).all() else cat["st"],
+            sigma_r_deg=None if np.isnan(cat["sr"]).all() else cat["sr"],
+        )
     metric_scenes = [n for n, g in gts.items() if g.metric]
     pooled["translation_scenes"] = metric_scenes
     pooled["translation_units"] = "m" if metric_scenes else None
@@ -114,6 +169,8 @@ def evaluate(
         pooled["recall_joint"] = [None] * len(thresholds.joint_m_deg)
     for key in ("failed", "missing"):
         pooled[key] = sum(per_scene[n][key] for n in per_scene)
+    pooled["truth"] = _one({per_scene[n]["truth"] for n in per_scene})
+    pooled["circular"] = any(per_scene[n]["circular"] for n in per_scene)
 
     summary = {
         "format": SUMMARY_FORMAT,
@@ -125,26 +182,56 @@ def evaluate(
         "split": split,
         "pose_convention": "cam_from_world, OpenCV axes, quaternion (w, x, y, z), scene ENU frame",
         "dataset_versions": {n: g.dataset_version for n, g in gts.items()},
+        "truth": {
+            n: {"kind": g.truth, "file": g.path, "what": TRUTH_NOTES[g.truth], "requested": truth}
+            for n, g in gts.items()
+        },
+        "circular": pooled["circular"],
         "thresholds": thresholds.to_dict(),
-        "recall_denominator": "all queries of the split (failed and missing queries count as misses)",
+        "recall_denominator": RECALL_DENOMINATOR,
         "pooling": POOLING,
         "counts": {
             "entries": len(pred.ids),
             "matched": matched,
-            "ignored_other_scenes": len(ignored),
+            "ignored_other_scenes": len(pred.ids) - matched,
             "queries": int(sum(per_scene[n]["queries"] for n in per_scene)),
         },
         "convention_warnings": warnings_out,
+        "warnings": other_warnings,
         "scenes": per_scene,
         "pooled": pooled,
         "per_query": PER_QUERY_FILE,
     }
     if out_dir is not None:
-        out = Path(out_dir)
+        _write_outputs(Path(out_dir), summary, rows)
+    return summary
+
+
+def _write_outputs(out: Path, summary: dict, rows: list[pd.DataFrame]) -> None:
+    """per_query.csv, then summary.json (strict JSON), each atomically. ValueError if the folder is unusable."""
+    try:
         with atomic_path(out / PER_QUERY_FILE) as tmp:
             pd.concat(rows, ignore_index=True).to_csv(tmp, index=False, float_format="%.6g")
-        write_json(out / SUMMARY_FILE, summary)
-    return summary
+        write_json_strict(out / SUMMARY_FILE, summary)
+    except OSError as err:
+        raise ValueError(f"{out}: cannot write the evaluation outputs there ({err.strerror or err})") from None
+
+
+def _one(values: set) -> str:
+    return next(iter(values)) if len(values) == 1 else "mixed"
+
+
+def _sigma_counts(gt: GroundTruth) -> dict:
+    """How many queries carry each σ and each tier (the judging rule: thresholds.judging)."""
+
+    def n(a):
+        return 0 if a is None else int((~np.isnan(a)).sum())
+
+    out = {"queries_with_sigma_center": n(gt.sigma_center), "queries_with_sigma_rotation": n(gt.sigma_rotation_deg)}
+    if gt.tiers is not None:
+        out["tiers"] = {t: gt.tiers.count(t) for t in sorted({t or "none" for t in gt.tiers} - {"none"})}
+        out["tiers"]["none"] = gt.tiers.count(None)
+    return out
 
 
 def set_of(gt: GroundTruth) -> set[str]:
@@ -156,7 +243,7 @@ def set_of(gt: GroundTruth) -> set[str]:
     return cached
 
 
-def _score_scene(pred: Predictions, index: dict[str, int], gt: GroundTruth) -> dict:
+def _score_scene(pred: Predictions, index: dict[str, int], gt: GroundTruth, th: Thresholds) -> dict:
     n = len(gt.ids)
     rows = np.array([index.get(q, -1) for q in gt.ids], int)
     present = rows >= 0
@@ -184,6 +271,17 @@ def _score_scene(pred: Predictions, index: dict[str, int], gt: GroundTruth) -> d
     for k in EXTRAS:
         frame[k] = np.where(present, pred.extras[k][safe], np.nan) if len(pred.ids) else np.nan
     frame["reason"] = [pred.reasons[i] if i >= 0 else None for i in rows]
+    frame["translation_units"] = gt.units
+    frame["truth"] = gt.truth
+    if gt.sigma_center is not None or gt.sigma_rotation_deg is not None or gt.tiers is not None:
+        none = np.full(n, np.nan)
+        sc = gt.sigma_center if gt.sigma_center is not None else none
+        sr = gt.sigma_rotation_deg if gt.sigma_rotation_deg is not None else none
+        frame["tier"] = gt.tiers if gt.tiers is not None else None
+        frame["sigma_center"] = sc
+        frame["sigma_rotation_deg"] = sr
+        frame["judged_from_translation"] = th.sigma_k * sc  # the smallest translation threshold that judges it
+        frame["judged_from_rotation_deg"] = th.sigma_k * sr
     guard = convention_check(
         gt.rotations[localised],
         c_gt[localised],
@@ -247,49 +345,3 @@ def convention_check(
 
 def _med(x: np.ndarray) -> float | None:
     return None if len(x) == 0 else float(np.median(x))
-
-
-# --------------------------------------------------------------------------- text output
-
-
-def format_summary(summary: dict) -> str:
-    """A readable plain-text table of a summary (what ``histscene eval`` prints)."""
-    th = summary["thresholds"]
-    lines = [f"method: {summary['method']}    split: {summary['split']}    evaluator {summary['evaluator_version']}"]
-    for w in summary["convention_warnings"]:
-        lines += ["", "!" * 100, w, "!" * 100]
-    header = f"{'scene':<16}{'queries':>8}{'cover.':>8}{'MTE':>10}{'med TE':>10}{'MAE °':>8}{'med AE °':>9}  units"
-    lines += ["", header, "-" * len(header)]
-    blocks = list(summary["scenes"].items()) + [("pooled", summary["pooled"])]
-    for name, s in blocks:
-        units = s.get("translation_units") or "n/a (no metric scene)"
-        lines.append(
-            f"{name:<16}{s['queries']:>8}{_pct(s['coverage']):>8}{_num(s['mte'], 3):>10}{_num(s['median_te'], 3):>10}"
-            f"{_num(s['mae_deg'], 1):>8}{_num(s['median_ae_deg'], 1):>9}  {units}"
-        )
-    lines.append("MTE/MAE: means over localised queries only; 95 % bootstrap intervals in the summary JSON.")
-    rh = "".join(f"{t:>7g}°" for t in th["rotation_deg"])
-    thh = "".join(f"{t:>7g}" for t in th["translation"])
-    jh = "".join(f"{a:g}/{b:g}°".rjust(10) for a, b in th["joint_translation_rotation"])
-    lines += ["", "recall % (failed and missing queries count as misses)", f"{'scene':<16}{rh} |{thh} |{jh}"]
-    for name, s in blocks:
-        lines.append(
-            f"{name:<16}{''.join(_pct(v).rjust(8) for v in s['recall_rotation'])} |"
-            f"{''.join(_pct(v).rjust(7) for v in s['recall_translation'])} |"
-            f"{''.join(_pct(v).rjust(10) for v in s['recall_joint'])}"
-        )
-    nonmetric = [n for n, s in summary["scenes"].items() if not s["metric"]]
-    if nonmetric:
-        lines.append(
-            f"non-metric scene(s) {', '.join(nonmetric)}: translation in model units, not metres; "
-            "excluded from pooled translation metrics"
-        )
-    return "\n".join(lines)
-
-
-def _pct(v) -> str:
-    return "–" if v is None else f"{100 * v:.1f}"
-
-
-def _num(v, digits: int) -> str:
-    return "–" if v is None else f"{v:.{digits}f}"

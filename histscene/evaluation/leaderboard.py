@@ -21,7 +21,15 @@ import numpy as np
 import pandas as pd
 
 from histscene.evaluation.evaluate import SUMMARY_FORMAT
+from histscene.evaluation.text import markdown as md_text
+from histscene.evaluation.text import terminal, tex
 from histscene.layout import atomic_path
+
+CIRCULAR_MARK = "†"  # after a method scored on the ground truth its own pipeline made
+CIRCULAR_NOTE = (
+    "† circular: the method is the pipeline that made this ground truth; its score measures agreement with "
+    "itself, not accuracy"
+)
 
 HEATCELL_MACRO = r"""% \heatcell{value}: green cell shading by recall level (needs \usepackage[table]{xcolor})
 \providecommand{\heatcell}[1]{%
@@ -58,7 +66,55 @@ def load_summaries(paths: list[str | os.PathLike]) -> list[dict]:
     splits = {s["split"] for s in out}
     if len(splits) > 1:
         raise ValueError(f"summaries mix splits {sorted(splits)}; build one leaderboard per split")
+    for sc in _scenes(out):
+        kinds = {_truth(s, sc) for s in out if sc in s["scenes"]}
+        if len(kinds) > 1:
+            raise ValueError(
+                f"summaries score scene {sc!r} against different truths ({', '.join(sorted(kinds))}); "
+                "build one leaderboard per truth (histscene eval --truth)"
+            )
     return out
+
+
+def _truth(s: dict, scene: str) -> str:
+    """Which truth scored ``scene`` in summary ``s`` ("exact" | "pipeline"; "not recorded" before 1.1)."""
+    return s["scenes"][scene].get("truth", "not recorded")
+
+
+def _circular(s: dict, scene: str | None = None) -> bool:
+    m = s["pooled"] if scene is None or scene == "pooled" else s["scenes"].get(scene, {})
+    return bool(m.get("circular"))
+
+
+def _label(s: dict, scene: str | None = None) -> str:
+    """The method name (raw) plus the circular mark where it applies."""
+    return s["method"] + (f" {CIRCULAR_MARK}" if _circular(s, scene) else "")
+
+
+def truth_line(summaries: list[dict]) -> str:
+    """One sentence naming the truth of each scene (what every leaderboard file states)."""
+    parts = []
+    for sc in _scenes(summaries):
+        s = next(x for x in summaries if sc in x["scenes"])
+        kind = _truth(s, sc)
+        what = {"exact": "exact truth (the demo's true poses)", "pipeline": "the dataset's ground truth"}
+        parts.append(f"{sc}: {what.get(kind, kind)}")
+    return "Scored against: " + "; ".join(parts) + "."
+
+
+def _judged(m: dict, group: str) -> list[int]:
+    """Judged-query counts of a recall group; all queries for summaries written before judged counts existed."""
+    n = len(m[f"recall_{group}"])
+    return m.get(f"judged_{group}") or [m["queries"]] * n
+
+
+def _any_partial(summaries: list[dict], scene: str | None = None) -> bool:
+    """Whether any recall (of ``scene``, default: of any block) judges fewer queries than the split has."""
+    if scene is None:
+        blocks = [m for s in summaries for m in [*s["scenes"].values(), s["pooled"]]]
+    else:
+        blocks = [s["scenes"][scene] for s in summaries if scene in s["scenes"]]
+    return any(j < m["queries"] for m in blocks for g in ("rotation", "translation", "joint") for j in _judged(m, g))
 
 
 def _scenes(summaries: list[dict]) -> list[str]:
@@ -72,8 +128,10 @@ def results_frame(summaries: list[dict]) -> pd.DataFrame:
         th = s["thresholds"]
         for name, m in list(s["scenes"].items()) + [("pooled", s["pooled"])]:
             row = {
-                "method": s["method"],
+                "method": terminal(s["method"]),
                 "scene": name,
+                "truth": s["pooled"].get("truth", "not recorded") if name == "pooled" else _truth(s, name),
+                "circular": _circular(s, name),
                 "queries": m["queries"],
                 "localised": m["localised"],
                 "coverage_pct": _pc(m["coverage"]),
@@ -87,16 +145,23 @@ def results_frame(summaries: list[dict]) -> pd.DataFrame:
                 "mae_ci_high": m["ci95"]["mae_deg"][1],
                 "median_ae_deg": m["median_ae_deg"],
             }
-            for t, v in zip(th["rotation_deg"], m["recall_rotation"], strict=True):
-                row[f"recall_R{t:g}deg_pct"] = _pc(v)
-            for t, v in zip(th["translation"], m["recall_translation"], strict=True):
-                row[f"recall_t{t:g}_pct"] = _pc(v)
-            for (a, b), v in zip(th["joint_translation_rotation"], m["recall_joint"], strict=True):
-                row[f"recall_t{a:g}_R{b:g}deg_pct"] = _pc(v)
+            for group, names in _recall_names(th).items():
+                for col, v, j in zip(names, m[f"recall_{group}"], _judged(m, group), strict=True):
+                    row[f"recall_{col}_pct"] = _pc(v)
+                    row[f"judged_{col}"] = j
             row["evaluator_version"] = s["evaluator_version"]
             row["convention_warning"] = bool(s.get("convention_warnings"))
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _recall_names(th: dict) -> dict[str, list[str]]:
+    """Column stems of each recall group: R5deg, t0.5, t0.25_R2deg, ..."""
+    return {
+        "rotation": [f"R{t:g}deg" for t in th["rotation_deg"]],
+        "translation": [f"t{t:g}" for t in th["translation"]],
+        "joint": [f"t{a:g}_R{b:g}deg" for a, b in th["joint_translation_rotation"]],
+    }
 
 
 def _pc(v):
@@ -133,7 +198,11 @@ def markdown(summaries: list[dict]) -> str:
         "queries only; coverage = localised / queries in the split; recalls count failed and missing queries "
         "as misses. Best per column in bold.",
         "",
+        truth_line(summaries),
+        "",
     ]
+    if _any_circular(summaries):
+        out += [CIRCULAR_NOTE + ".", ""]
     head = (
         "| method | "
         + " | ".join(f"{sc} MTE ({_unit(summaries, sc)}) | {sc} MAE (°) | {sc} coverage (%)" for sc in scenes)
@@ -155,18 +224,26 @@ def markdown(summaries: list[dict]) -> str:
             cov = s["scenes"].get(sc, {}).get("coverage")
             parts.append(_fmt(_pc(cov), 1))
         warn = " ⚠ convention" if s.get("convention_warnings") else ""
-        out.append(f"| {s['method']}{warn} | " + " | ".join(parts) + " |")
+        mark = f" {CIRCULAR_MARK}" if _circular(s) else ""
+        out.append(f"| {md_text(s['method'])}{mark}{warn} | " + " | ".join(parts) + " |")
     rcols = (
         [f"{t:g}°" for t in th["rotation_deg"]]
         + [f"{t:g}" for t in th["translation"]]
         + [f"{a:g}/{b:g}°" for a, b in th["joint_translation_rotation"]]
+    )
+    k = th.get("judging", {}).get("sigma_k", 3)
+    judged_note = (
+        " `66.7 (12/15)`: a recall over the 12 of 15 queries whose ground truth can judge that threshold "
+        f"(threshold ≥ {k:g} σ); a cell without a count judges every query."
+        if _any_partial(summaries)
+        else " Every query is judged at every threshold (no ground-truth σ limits any)."
     )
     out += [
         "",
         "## Cumulative recall (%)",
         "",
         "Angular thresholds in degrees; translation thresholds in the scene's units (m unless marked); "
-        "joint = translation AND rotation.",
+        "joint = translation AND rotation." + judged_note,
         "",
         "| scene | method | " + " | ".join(rcols) + " |",
         "|---|---|" + "---:|" * len(rcols),
@@ -176,14 +253,14 @@ def markdown(summaries: list[dict]) -> str:
             m = s["pooled"] if sc == "pooled" else s["scenes"].get(sc)
             if m is None:
                 continue
-            vals = m["recall_rotation"] + m["recall_translation"] + m["recall_joint"]
+            vals = [_recall_cell(v, j, m["queries"]) for g in GROUPS for v, j in _recalls(m, g)]
             label = sc if sc == "pooled" or _unit(summaries, sc) == "m" else f"{sc} (model units)"
-            out.append(f"| {label} | {s['method']} | " + " | ".join(_fmt(_pc(v), 1) for v in vals) + " |")
+            out.append(f"| {label} | {md_text(_label(s, sc))} | " + " | ".join(vals) + " |")
     out += [
         "",
         "Versions: "
         + ", ".join(
-            f"{s['method']}: evaluator {s['evaluator_version']}, dataset "
+            f"{md_text(s['method'])}: evaluator {s['evaluator_version']}, dataset "
             + ", ".join(f"{k} {v}" for k, v in s["dataset_versions"].items())
             for s in summaries
         ),
@@ -192,14 +269,21 @@ def markdown(summaries: list[dict]) -> str:
     return "\n".join(out)
 
 
-def _tex(s: str) -> str:
-    return (
-        s.replace("\\", r"\textbackslash{}")
-        .replace("&", r"\&")
-        .replace("_", r"\_")
-        .replace("%", r"\%")
-        .replace("#", r"\#")
-    )
+GROUPS = ("rotation", "translation", "joint")  # the recall groups, in table order
+
+
+def _recalls(m: dict, group: str) -> list[tuple]:
+    """(recall, judged count) per threshold of a group."""
+    return list(zip(m[f"recall_{group}"], _judged(m, group), strict=True))
+
+
+def _any_circular(summaries: list[dict]) -> bool:
+    return any(_circular(s) for s in summaries)
+
+
+def _recall_cell(v, judged: int, queries: int) -> str:
+    txt = _fmt(_pc(v), 1)
+    return txt if judged >= queries else f"{txt} ({judged}/{queries})"
 
 
 def latex_table2(summaries: list[dict]) -> str:
@@ -208,9 +292,10 @@ def latex_table2(summaries: list[dict]) -> str:
     cols = "X" + "cc" * len(scenes)
     lines = [
         "% generated by histscene leaderboard; needs \\usepackage{tabularx}",
+        f"% {truth_line(summaries)}",
         f"\\begin{{tabularx}}{{\\textwidth}}{{{cols}}}",
         "\\hline",
-        " & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{_tex(sc)}}}" for sc in scenes) + " \\\\",
+        " & " + " & ".join(f"\\multicolumn{{2}}{{c}}{{{tex(sc)}}}" for sc in scenes) + " \\\\",
         f"\\cline{{2-{1 + 2 * len(scenes)}}}",
         "Method & "
         + " & ".join(f"MTE ({'m' if _unit(summaries, sc) == 'm' else 'units'}) & MAE" for sc in scenes)
@@ -229,9 +314,27 @@ def latex_table2(summaries: list[dict]) -> str:
                 v = m.get(key)
                 txt = "--" if v is None else f"{v:.{d}f}{suffix}"
                 cells.append(f"\\textbf{{{txt}}}" if i in best[(sc, key)] else txt)
-        lines.append(f"{_tex(s['method'])} & " + " & ".join(cells) + " \\\\")
-    lines += ["\\hline", "\\end{tabularx}", ""]
+        lines.append(f"{_tex_method(s, None)} & " + " & ".join(cells) + " \\\\")
+    lines += ["\\hline", *_tex_notes(summaries, 1 + 2 * len(scenes), partial=False), "\\end{tabularx}", ""]
     return "\n".join(lines)
+
+
+def _tex_method(s: dict, scene: str | None) -> str:
+    return tex(s["method"]) + ("$^\\dagger$" if _circular(s, scene) else "")
+
+
+def _tex_notes(summaries: list[dict], ncols: int, *, partial: bool) -> list[str]:
+    """Footnote rows: the truth used, the circular mark, the judged counts."""
+    notes = [tex(truth_line(summaries))]
+    if _any_circular(summaries):
+        notes.append("$^\\dagger$" + tex(CIRCULAR_NOTE.removeprefix(CIRCULAR_MARK)))
+    if partial:
+        k = summaries[0]["thresholds"].get("judging", {}).get("sigma_k", 3)
+        notes.append(
+            "A count in parentheses: the recall is over that many queries, those whose ground truth can judge "
+            f"the threshold (threshold $\\geq {k:g}\\sigma$)."
+        )
+    return [f"\\multicolumn{{{ncols}}}{{l}}{{\\footnotesize {n}}} \\\\" for n in notes]
 
 
 def latex_table4(summaries: list[dict]) -> str:
@@ -242,6 +345,7 @@ def latex_table4(summaries: list[dict]) -> str:
     lines = [
         HEATCELL_MACRO,
         "% needs \\usepackage[table]{xcolor} and \\usepackage{multirow}",
+        f"% {truth_line(summaries)}",
         f"\\begin{{tabular}}{{ll {'c' * nr} c {'c' * nt}}}",
         "\\hline",
         f"& & \\multicolumn{{{nr}}}{{c}}{{Angular (\\%)}} & & \\multicolumn{{{nt}}}{{c}}{{Translation (\\%)}} \\\\",
@@ -255,20 +359,20 @@ def latex_table4(summaries: list[dict]) -> str:
     ]
     for sc in scenes:
         rows = [s for s in summaries if sc in s["scenes"]]
-        label = _tex(sc) if _unit(summaries, sc) == "m" else f"{_tex(sc)} (model units)"
+        label = tex(sc) if _unit(summaries, sc) == "m" else f"{tex(sc)} (model units)"
         for k, s in enumerate(rows):
             m = s["scenes"][sc]
             first = f"\\multirow{{{len(rows)}}}{{*}}{{{label}}}" if k == 0 else ""
-            rr = " & ".join(_heat(v) for v in m["recall_rotation"])
-            tt = " & ".join(_heat(v) for v in m["recall_translation"])
-            lines.append(f"{first} & {_tex(s['method'])} & {rr} && {tt} \\\\")
+            rr, tt = (" & ".join(_heat(v, j, m["queries"]) for v, j in _recalls(m, g)) for g in GROUPS[:2])
+            lines.append(f"{first} & {_tex_method(s, sc)} & {rr} && {tt} \\\\")
         lines.append("\\hline")
-    lines += ["\\end{tabular}", ""]
+    lines += [*_tex_notes(summaries, 4 + nr + nt, partial=_any_partial(summaries)), "\\end{tabular}", ""]
     return "\n".join(lines)
 
 
-def _heat(v) -> str:
-    return "--" if v is None else f"\\heatcell{{{100 * v:.1f}}}"
+def _heat(v, judged: int, queries: int) -> str:
+    cell = "--" if v is None else f"\\heatcell{{{100 * v:.1f}}}"
+    return cell if judged >= queries else f"{cell}\\,{{\\scriptsize({judged})}}"
 
 
 def _heat_css(pct) -> str:
@@ -307,8 +411,11 @@ def html_page(summaries: list[dict], plots: list[str]) -> str:
         "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:900px}</style></head><body>"
         f"<h1>histscene leaderboard — split {html.escape(summaries[0]['split'])}</h1>"
         "<p>MTE/median TE in the scene's translation units (m for metric scenes); MAE in degrees, over "
-        "localised queries only. Recalls (%) count failed and missing queries as misses.</p>"
-        f"<table><tr>{head}</tr>{''.join(body)}</table>{imgs}</body></html>\n"
+        "localised queries only. Recalls (%) count failed and missing queries as misses; each recall is over "
+        "the queries its ground truth can judge (the judged_* columns count them).</p>"
+        f"<p>{html.escape(truth_line(summaries))}</p>"
+        + (f"<p>{html.escape(CIRCULAR_NOTE)}; rows marked circular = True.</p>" if _any_circular(summaries) else "")
+        + f"<table><tr>{head}</tr>{''.join(body)}</table>{imgs}</body></html>\n"
     )
 
 
@@ -326,6 +433,7 @@ def cumulative_plots(summaries: list[dict], out_dir: Path) -> list[str]:
         if not p.is_file():
             raise FileNotFoundError(f"{p}: per-query errors of {s['method']!r} (named by its summary) not found")
         frames[s["method"]] = pd.read_csv(p)
+    labels = {s["method"]: terminal(_label(s)) for s in summaries}
     plt.rcParams["svg.hashsalt"] = "histscene"  # deterministic SVG ids
     for sc in _scenes(summaries):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
@@ -337,7 +445,7 @@ def cumulative_plots(summaries: list[dict], out_dir: Path) -> list[str]:
             n = len(d)
             for ax, col in zip(axes, ("translation_error", "rotation_error_deg"), strict=True):
                 e = np.sort(d[col].dropna().to_numpy())
-                ax.step(np.concatenate([[0], e]), np.arange(len(e) + 1) / n * 100, where="post", label=method)
+                ax.step(np.concatenate([[0], e]), np.arange(len(e) + 1) / n * 100, where="post", label=labels[method])
         axes[0].set_xlabel(f"translation error ({'m' if unit == 'm' else 'model units, scene not metric'})")
         axes[1].set_xlabel("rotation error (°)")
         for ax in axes:
@@ -346,7 +454,16 @@ def cumulative_plots(summaries: list[dict], out_dir: Path) -> list[str]:
             ax.grid(alpha=0.3)
         axes[1].set_xlim(0, 180)
         axes[0].legend(fontsize=8)
-        fig.suptitle(f"{sc}: cumulative error (failed and missing queries never reach the curve)")
+        s0 = next(s for s in summaries if sc in s["scenes"])
+        notes = [f"truth: {_truth(s0, sc)}"]
+        if _any_partial(summaries, sc):
+            notes.append("curves over all queries; recalls in the tables judge only where threshold ≥ k σ")
+        if any(_circular(s, sc) for s in summaries):
+            notes.append(f"{CIRCULAR_MARK} circular: scored on its own pipeline's truth")
+        fig.suptitle(
+            f"{sc}: cumulative error (failed and missing queries never reach the curve)\n" + "; ".join(notes),
+            fontsize=10,
+        )
         fig.tight_layout()
         for ext in ("png", "svg"):
             target = out_dir / "plots" / f"cumulative_{sc}.{ext}"

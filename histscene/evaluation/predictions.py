@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import cache
@@ -26,7 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from histscene.evaluation.thresholds import MAX_PREDICTIONS_BYTES, QUAT_NORM_TOL, ROTATION_ORTHO_TOL
+from histscene.evaluation.thresholds import (
+    MAX_ABS_TRANSLATION,
+    MAX_PREDICTIONS_BYTES,
+    QUAT_NORM_TOL,
+    ROTATION_ORTHO_TOL,
+)
 from histscene.geometry import Pose, quat_wxyz_to_matrix
 from histscene.layout import atomic_path
 
@@ -37,6 +43,14 @@ MAX_LISTED_PROBLEMS = 25  # the error message lists this many problems, then a c
 # jsonschema costs ~0.5 ms per entry: beyond this many entries (no scene has 1/10 of it) the schema checks
 # the first ones only; the hand-written checks, which enforce everything the schema says, check all.
 SCHEMA_CHECK_MAX_ENTRIES = 5000
+# what a path that is not a regular file is (stat test -> words), for the error message
+FILE_KINDS = (
+    ("S_ISDIR", "a directory"),
+    ("S_ISFIFO", "a FIFO (named pipe)"),
+    ("S_ISCHR", "a character device (such as /dev/null)"),
+    ("S_ISBLK", "a block device"),
+    ("S_ISSOCK", "a socket"),
+)
 
 
 class PredictionsError(ValueError):
@@ -83,8 +97,7 @@ def schema() -> dict:
 def load_predictions(path: str | os.PathLike, *, max_bytes: int = MAX_PREDICTIONS_BYTES) -> Predictions:
     """Read and validate a predictions file. Raises FileNotFoundError or PredictionsError."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such predictions file")
+    _regular_file(path)
     size = path.stat().st_size
     if size > max_bytes:
         raise PredictionsError(
@@ -95,6 +108,20 @@ def load_predictions(path: str | os.PathLike, *, max_bytes: int = MAX_PREDICTION
             ],
         )
     return parse_predictions(path.read_bytes(), source=str(path), max_bytes=max_bytes)
+
+
+def _regular_file(path: Path) -> None:
+    """FileNotFoundError if ``path`` does not exist; PredictionsError if it is not a regular file."""
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such predictions file")
+    if path.is_file():
+        return
+    mode = path.stat().st_mode
+    kind = next(
+        (name for test, name in FILE_KINDS if getattr(stat, test)(mode)),
+        "not a regular file",
+    )
+    raise PredictionsError(str(path), [f"is {kind}, not a predictions file (a JSON file is expected)"])
 
 
 def parse_predictions(
@@ -124,6 +151,8 @@ def parse_predictions(
         raise PredictionsError(source, [f"not valid JSON: {err.msg} at line {err.lineno} column {err.colno}"]) from None
     except RecursionError:
         raise PredictionsError(source, ["not valid input: JSON nested too deeply"]) from None
+    except ValueError as err:  # Python refuses integers of more than 4300 digits (int_max_str_digits)
+        raise PredictionsError(source, [f"not valid input: a number is too long to read ({err})"]) from None
     problems = list(duplicates)
     pred = _validate_document(doc, problems)
     if problems:
@@ -150,6 +179,8 @@ def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
     metadata = doc.get("metadata", {})
     if not isinstance(metadata, dict):
         problems.append(f'top level: field "metadata" must be an object, got {_kind(metadata)}')
+    else:
+        _strict_json(metadata, "metadata", problems)
     if "convention" in doc and not isinstance(doc["convention"], str):
         problems.append(f'top level: field "convention" must be a string, got {_kind(doc["convention"])}')
     entries = doc.get("predictions")
@@ -172,7 +203,9 @@ def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
         reasons.append(None)
         where = f"predictions[{qid!r}]"
         if not _valid_query_id(qid):
-            problems.append(f'{where}: key must be "<scene>/<image id>" with [A-Za-z0-9._-] on each side')
+            problems.append(
+                f'{where}: key must be "<scene>/<image id>" with [A-Za-z0-9._-] on each side, neither "." nor ".."'
+            )
         if not isinstance(entry, dict):
             problems.append(f'{where}: expected an object (a pose or {{"failed": true}}), got {_kind(entry)}')
             continue
@@ -213,7 +246,12 @@ def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
             problems.append(f"{where}.tvec: missing (cam_from_world translation, 3 numbers)")
         else:
             t = _vector(entry["tvec"], 3, f"{where}.tvec", problems)
-            if t is not None:
+            if t is not None and np.abs(t).max() > MAX_ABS_TRANSLATION:
+                problems.append(
+                    f"{where}.tvec: |component| {np.abs(t).max():.3g} is above {MAX_ABS_TRANSLATION:g} (scene "
+                    'units): no pose of a scene; submit {"failed": true} for a query the method could not place'
+                )
+            elif t is not None:
                 tvec[i] = t
         if has_q:
             q = _vector(entry["qvec_wxyz"], 4, f"{where}.qvec_wxyz", problems)
@@ -273,9 +311,33 @@ def _schema_check(doc: dict, problems: list[str]) -> None:
         problems.append(f"{loc}: does not match the schema: {err.message}")
 
 
+def valid_scene_name(name: str) -> bool:
+    """A scene name or image id: [A-Za-z0-9._-], non-empty, and not "." or ".." (which leave the root)."""
+    return (
+        isinstance(name, str)
+        and name not in ("", ".", "..")
+        and all(c.isascii() and (c.isalnum() or c in "._-") for c in name)
+    )
+
+
 def _valid_query_id(qid: str) -> bool:
     parts = qid.split("/")
-    return len(parts) == 2 and all(p and all(c.isascii() and (c.isalnum() or c in "._-") for c in p) for p in parts)
+    return len(parts) == 2 and all(valid_scene_name(p) for p in parts)
+
+
+def _strict_json(value: Any, where: str, problems: list[str]) -> None:
+    """Refuse what strict JSON cannot hold (NaN, Infinity, numbers beyond a float) anywhere inside ``value``."""
+    stack = [(value, where)]
+    while stack:  # iterative: a deeply nested metadata object must not exhaust the call stack
+        v, at = stack.pop()
+        if isinstance(v, float) and not math.isfinite(v):
+            problems.append(f"{at}: {v!r} is not allowed (strict JSON has no NaN or Infinity)")
+        elif isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2**1023:
+            problems.append(f"{at}: integer of {len(str(abs(v)))} digits is beyond a float (too large)")
+        elif isinstance(v, dict):
+            stack.extend((x, f"{at}[{k!r}]") for k, x in reversed(v.items()))
+        elif isinstance(v, list):
+            stack.extend((x, f"{at}[{k}]") for k, x in reversed(list(enumerate(v))))
 
 
 def _kind(v: Any) -> str:

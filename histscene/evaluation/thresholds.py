@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 # Bump when a change would alter any number in a summary (metrics, thresholds, pooling, bootstrap).
-EVALUATOR_VERSION = "1.0.0"
+EVALUATOR_VERSION = "1.1.0"  # 1.1: judged queries per threshold (σ), comparison tolerance
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -30,13 +30,35 @@ class Thresholds:
     confidence: float = 0.95
     # a rotation/translation counts as within a threshold when error <= threshold (inclusive)
     inclusive: bool = field(default=True)
+    # relative tolerance of every threshold comparison: error <= t (1 + rel_tol) counts as within (exclusive:
+    # error < t (1 - rel_tol)), so an error printed as exactly the threshold (1.0 m +- 3e-15) is within
+    rel_tol: float = 1e-9
+    # a query whose ground truth carries sigma is judged at a threshold only where threshold >= sigma_k * sigma
+    # (translation thresholds vs sigma_center_m, angular vs sigma_rotation_deg, joint bins need both); 3 sigma
+    # puts the truth's own error below the threshold for 99.7 % of Gaussian truths (docs/EVALUATION.md)
+    sigma_k: float = 3.0
+    # bootstrap resamples are drawn and reduced in chunks of about this many (resample, query) cells, so the
+    # memory is bounded (~100 MB) whatever the number of queries
+    bootstrap_chunk_cells: int = 4_000_000
 
     def to_dict(self) -> dict:
         return {
             "rotation_deg": list(self.rotation_deg),
             "translation": list(self.translation_m),
             "joint_translation_rotation": [list(p) for p in self.joint_m_deg],
-            "comparison": "error <= threshold" if self.inclusive else "error < threshold",
+            "comparison": (
+                f"error <= threshold * (1 + {self.rel_tol:g})"
+                if self.inclusive
+                else f"error < threshold * (1 - {self.rel_tol:g})"
+            ),
+            "judging": {
+                "sigma_k": self.sigma_k,
+                "rule": (
+                    f"a query is judged at a threshold only where threshold * (1 + {self.rel_tol:g}) >= "
+                    f"{self.sigma_k:g} * sigma of its ground truth (translation: sigma_center_m, rotation: "
+                    "sigma_rotation_deg, joint: both); a query without sigma is judged at every threshold"
+                ),
+            },
             "bootstrap": {
                 "samples": self.bootstrap_samples,
                 "seed": self.bootstrap_seed,
@@ -47,6 +69,10 @@ class Thresholds:
 
 
 DEFAULT_THRESHOLDS = Thresholds()
+
+# The largest |component| of a submitted tvec (scene units: metres, model units in a non-metric scene). A
+# camera 10^6 km away is no pose of a scene; above this, squares and sums of errors could overflow to inf.
+MAX_ABS_TRANSLATION = 1e9
 
 # Validation tolerances for submitted rotations.
 # A quaternion whose norm is off by more than this is rejected (not silently normalised): 1e-3 accepts
