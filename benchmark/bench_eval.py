@@ -1,11 +1,15 @@
-"""Evaluator throughput: vectorised scoring vs a plain Python loop over the same predictions.
+"""Evaluator throughput: vectorised scoring vs a plain Python loop, and ``histscene eval`` end to end.
 
-Scores N synthetic queries (errors, recalls at every threshold, means and medians; no bootstrap) both ways
-in one run, checks they agree, and writes benchmark/results/eval_throughput.json. Goal: >= 100 000
-queries/s vectorised. Also times the whole ``evaluate`` (parse + validate + score + bootstrap) on a
-smaller file, for information.
+1. Scores N synthetic queries (errors, recalls at every threshold, means and medians; no bootstrap) both
+   ways in one run, checks they agree. Goal: >= 100 000 queries/s vectorised.
+2. Runs ``histscene eval`` (a fresh Python process: imports, parse, validate, score, 2000-sample bootstrap,
+   write summary.json + per_query.csv) on a 100 000-query predictions file and its ground truth, and records
+   its wall time, CPU time and peak RSS. Goal: <= 10 s and <= 2 GiB. The 1-minute load average before and
+   after is recorded: on a shared machine the wall time includes waiting for a core.
 
-    nice -n 10 python benchmark/bench_eval.py [--queries 200000] [--loop-queries 20000]
+Writes benchmark/results/eval_throughput.json.
+
+    nice -n 10 python benchmark/bench_eval.py [--queries 200000] [--loop-queries 20000] [--e2e-queries 100000]
 """
 
 from __future__ import annotations
@@ -13,15 +17,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
+import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from histscene.evaluation import evaluate, write_predictions
 from histscene.evaluation import metrics as M
+from histscene.evaluation import write_predictions
 from histscene.evaluation.thresholds import DEFAULT_THRESHOLDS as TH
 from histscene.geometry import Pose, quat_wxyz_to_matrix
 from histscene.layout import write_json
@@ -97,6 +105,7 @@ def timed(fn, *args, repeats: int = 3):
 
 
 def end_to_end(n: int) -> dict:
+    """``histscene eval`` of n synthetic queries (10 % failed) in a child process: wall, CPU, peak RSS."""
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         r_gt, t_gt, r_pr, t_pr, fail = synthetic(n, seed=1)
@@ -118,14 +127,44 @@ def end_to_end(n: int) -> dict:
         write_predictions(
             d / "p.json", "bench", {q: None if fail[i] else Pose(r_pr[i], t_pr[i]) for i, q in enumerate(ids)}
         )
+        cmd = [
+            sys.executable,
+            "-m",
+            "histscene.cli",
+            "eval",
+            str(d / "p.json"),
+            "--root",
+            str(d),
+            "--out",
+            str(d / "out"),
+        ]
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+        load_before = os.getloadavg()[0]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        evaluate(d / "p.json", root=d, out_dir=d / "out")
-        dt = time.perf_counter() - t0
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if proc.returncode != 0:
+            raise RuntimeError(f"histscene eval failed: {proc.stderr[-2000:]}")
+        summary = json.loads((d / "out" / "summary.json").read_text())
+        sizes = {"predictions_MiB": (d / "p.json").stat().st_size / 2**20,
+                 "ground_truth_MiB": (d / "bench" / "gt" / "test.json").stat().st_size / 2**20}  # fmt: skip
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    peak_gib = after.ru_maxrss * 1024 / 2**30  # Linux: KiB; the largest child so far (only this one ran)
     return {
         "queries": n,
-        "seconds": dt,
-        "queries_per_s": n / dt,
-        "includes": "read + validate (incl. JSON Schema) + score + 2000-sample bootstrap + write CSV/JSON",
+        "command": "histscene eval p.json --root ROOT --out OUT (a fresh process)",
+        "seconds": wall,
+        "cpu_seconds": cpu,
+        "peak_rss_GiB": peak_gib,
+        "queries_per_s": n / wall,
+        "load_average_1min": {"before": load_before, "after": os.getloadavg()[0], "cores": os.cpu_count()},
+        "files": sizes,
+        "scored_queries": summary["counts"]["queries"],
+        "goal": {"seconds": 10.0, "peak_rss_GiB": 2.0},
+        "goal_met": bool(wall <= 10.0 and peak_gib <= 2.0),
+        "includes": "interpreter start + imports + read + validate + score + 2000-sample bootstrap + write CSV/JSON",
     }
 
 
@@ -133,7 +172,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--queries", type=int, default=200_000, help="queries scored by the vectorised path")
     ap.add_argument("--loop-queries", type=int, default=20_000, help="the loop scores this prefix (it is slow)")
-    ap.add_argument("--e2e-queries", type=int, default=20_000, help="queries for the end-to-end evaluate timing")
+    ap.add_argument("--e2e-queries", type=int, default=100_000, help="queries for the end-to-end histscene eval")
     args = ap.parse_args()
     data = synthetic(args.queries)
     t_vec, v = timed(score_vectorised, *data)
@@ -153,6 +192,7 @@ def main() -> None:
         "goal_met": bool(vec_qps >= 100_000),
         "scored": "translation + rotation errors, 6 + 7 + 3 recalls, means, medians; 10 % failures",
         "end_to_end": end_to_end(args.e2e_queries),
+        "note": "measured on a machine shared with other work (2 cores): see load_average_1min",
     }
     write_json(RESULTS, result)
     print(json.dumps(result, indent=2))

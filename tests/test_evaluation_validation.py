@@ -283,3 +283,50 @@ def test_fuzz_raw_bytes(data):
         parse_predictions(data)
     except PredictionsError as err:
         assert err.problems
+
+
+# --------------------------------------------------------------------------- the schema is the definition
+# The evaluator runs jsonschema on the top level and the first SCHEMA_CHECK_MAX_ENTRIES entries only (it costs
+# ~0.5 ms per entry); these properties show that the hand-written checks, which see every entry, accept
+# nothing the schema refuses.
+
+numbers = st.integers(-5, 5) | st.floats(-2, 2, allow_nan=False)
+near_entry = st.fixed_dictionaries(
+    {},
+    optional={
+        "qvec_wxyz": st.just([1.0, 0.0, 0.0, 0.0]) | st.lists(numbers, min_size=3, max_size=5),
+        "rotation_matrix": st.just([[1, 0, 0], [0, 1, 0], [0, 0, 1]]) | st.lists(st.lists(numbers, max_size=3)),
+        "tvec": st.lists(numbers, min_size=2, max_size=4),
+        "failed": st.just(True) | st.booleans() | st.none(),
+        "reason": st.text(max_size=3) | st.integers(),
+        "focal_px": numbers | st.text(max_size=2),
+        "confidence": numbers,
+        "runtime_s": numbers,
+        "extra": numbers,
+    },
+)
+near_key = st.sampled_from(["demo/a", "demo/b.c", "../x", "demo/..", "x", "a/b/c", "dé/x", "demo/a\n", "./a"])
+near_doc = st.fixed_dictionaries(
+    {
+        "format": st.just("histscene-predictions/1") | st.sampled_from(["histscene-predictions/2", 1]),
+        "predictions": st.dictionaries(near_key, near_entry, max_size=3),
+    },
+    optional={
+        "method": st.sampled_from(["m", "", " ", 3]),
+        "metadata": st.just({}) | st.just([]) | st.dictionaries(st.text(max_size=3), numbers, max_size=2),
+        "convention": st.text(max_size=3) | st.integers(),
+        "other": st.integers(),
+    },
+)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(near_doc | doc_like)
+def test_hand_written_checks_accept_nothing_the_schema_refuses(d):
+    import jsonschema
+
+    try:
+        parse_predictions(json.dumps(d))
+    except PredictionsError:
+        return
+    jsonschema.validate(d, schema())  # accepted by the evaluator -> valid under the shipped schema

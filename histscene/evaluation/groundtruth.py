@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.evaluation.predictions import plain_numbers
 from histscene.geometry import quat_wxyz_to_matrix
 from histscene.layout import SceneLayout
 
@@ -91,13 +92,14 @@ def load_ground_truth(
     if kind == "exact" and not split.endswith(EXACT_SUFFIX):
         _same_queries(path, ids, layout.ground_truth(split))
     problems: list[str] = []
-    poses = np.full((len(ids), 7), np.nan)
-    sigma = {f: np.full(len(ids), np.nan) for f in SIGMA_FIELDS}
-    tiers: list[str | None] = [None] * len(ids)
-    for i, qid in enumerate(ids):
-        _query(qid, queries[qid], scene, i, poses, sigma, tiers, problems)
-        if len(problems) >= MAX_LISTED:
-            break
+    poses, sigma, tiers = _fast(ids, queries, scene)
+    bad = ~np.isfinite(poses).all(axis=1)
+    for name in SIGMA_FIELDS:
+        bad |= ~(np.isnan(sigma[name]) | (sigma[name] >= 0) & np.isfinite(sigma[name]))
+    norm = np.linalg.norm(poses[:, :4], axis=1)
+    bad |= ~((norm > 0.5) & (norm < 2.0))
+    for i in np.flatnonzero(bad)[: 4 * MAX_LISTED]:  # name the problems of the rows the fast checks refused
+        _query(ids[i], queries[ids[i]], scene, i, poses, sigma, tiers, problems)
     if problems:
         raise ValueError(f"{path}: bad ground truth:\n" + "\n".join(f"  - {p}" for p in problems[:MAX_LISTED]))
     metric = bool(doc.get("metric", False))
@@ -142,6 +144,46 @@ def _same_queries(exact: Path, ids: list[str], pipeline: Path) -> None:
             f"{exact}: exact truth is stale: its {len(ids)} queries differ from the {len(other)} of {pipeline} "
             "(rerun the audit stage, or score with --truth pipeline)"
         )
+
+
+def _fast(ids: list[str], queries: dict, scene: str) -> tuple[np.ndarray, dict[str, np.ndarray], list]:
+    """Poses (N, 7: qvec_wxyz, tvec), σ per field (N,) and tiers of well-typed queries; NaN rows elsewhere.
+
+    Only types are checked per query; the numbers are checked vectorised by the caller, which names the
+    problems of refused rows through :func:`_query`.
+    """
+    n = len(ids)
+    poses = np.full((n, 7), np.nan)
+    sigma = {f: np.full(n, np.nan) for f in SIGMA_FIELDS}
+    tiers: list[str | None] = [None] * n
+    rows, values = [], []
+    prefix = f"{scene}/"
+    for i, qid in enumerate(ids):
+        e = queries[qid]
+        if not (
+            qid.startswith(prefix)
+            and type(e) is dict
+            and plain_numbers(e.get("qvec_wxyz"), 4)
+            and plain_numbers(e.get("tvec"), 3)
+        ):
+            continue
+        if "sigma_center_m" in e or "sigma_rotation_deg" in e or "tier" in e:  # absent σ is NaN below;
+            # a NaN (or anything but a finite number) given is an error, which _query names
+            if not all(_finite(e[f]) for f in SIGMA_FIELDS if f in e) or "tier" in e and e["tier"] not in TIERS:
+                continue
+            tiers[i] = e.get("tier")
+        rows.append(i)
+        values.append(
+            [*e["qvec_wxyz"], *e["tvec"], e.get("sigma_center_m", math.nan), e.get("sigma_rotation_deg", math.nan)]
+        )
+    try:
+        v = np.array(values, float).reshape(-1, 7 + len(SIGMA_FIELDS))
+    except OverflowError:  # an integer beyond a float: every row goes to the checks that name it
+        return poses, sigma, [None] * n
+    poses[rows] = v[:, :7]
+    for k, f in enumerate(SIGMA_FIELDS):
+        sigma[f][rows] = v[:, 7 + k]
+    return poses, sigma, tiers
 
 
 def _query(qid, entry, scene: str, i: int, poses, sigma, tiers, problems: list[str]) -> None:

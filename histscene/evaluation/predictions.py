@@ -14,9 +14,11 @@ every problem is reported as a :class:`PredictionsError` naming the entry and fi
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
+import re
 import stat
 from collections import Counter
 from dataclasses import dataclass, field
@@ -40,9 +42,15 @@ FORMAT = "histscene-predictions/1"
 CONVENTION = "cam_from_world, OpenCV axes (x right, y down, z forward), quaternion (w, x, y, z), scene ENU, m"
 EXTRAS = ("focal_px", "confidence", "runtime_s")  # optional per-query numbers a method may report
 MAX_LISTED_PROBLEMS = 25  # the error message lists this many problems, then a count
-# jsonschema costs ~0.5 ms per entry: beyond this many entries (no scene has 1/10 of it) the schema checks
-# the first ones only; the hand-written checks, which enforce everything the schema says, check all.
-SCHEMA_CHECK_MAX_ENTRIES = 5000
+# jsonschema costs ~0.5 ms per entry (2.5 s per 5000 on 2 shared cores): it checks the top level and the
+# first entries only. The hand-written checks enforce everything the schema says on every entry (and more);
+# tests/test_evaluation_validation.py proves it on every bad-input class and on fuzzed documents.
+SCHEMA_CHECK_MAX_ENTRIES = 50
+# a scene name / image id, and a query id "<scene>/<image id>" (also the schema's propertyNames pattern)
+_PART = r"(?!\.\.?(?:/|\Z))[A-Za-z0-9._-]+"
+NAME = re.compile(_PART + r"\Z")
+QUERY_ID = re.compile(_PART + "/" + _PART + r"\Z")
+FAST_KEYS = frozenset({"qvec_wxyz", "tvec", *EXTRAS})  # the keys of an entry the fast path takes
 # what a path that is not a regular file is (stat test -> words), for the error message
 FILE_KINDS = (
     ("S_ISDIR", "a directory"),
@@ -64,6 +72,9 @@ class PredictionsError(ValueError):
         tail = f"\n  … and {more} more" if more > 0 else ""
         n = len(self.problems)
         super().__init__(f"{source}: {n} problem{'s' if n != 1 else ''}:\n{shown}{tail}")
+
+
+_NUMBER_TYPES = frozenset({int, float})  # JSON numbers as parsed (bool is neither)
 
 
 @dataclass(frozen=True)
@@ -141,9 +152,11 @@ def parse_predictions(
     duplicates: list[str] = []
 
     def pairs_hook(pairs):
-        counts = Counter(k for k, _ in pairs)
-        duplicates.extend(f"duplicate key {k!r} (appears {c} times)" for k, c in counts.items() if c > 1)
-        return dict(pairs)
+        d = dict(pairs)
+        if len(d) != len(pairs):  # rare: only then count (Counter per object would double the parse time)
+            counts = Counter(k for k, _ in pairs)
+            duplicates.extend(f"duplicate key {k!r} (appears {c} times)" for k, c in counts.items() if c > 1)
+        return d
 
     try:
         doc = json.loads(text, object_pairs_hook=pairs_hook)
@@ -159,6 +172,27 @@ def parse_predictions(
         raise PredictionsError(source, problems)
     assert pred is not None
     return pred
+
+
+@dataclass
+class _Rows:
+    """The arrays being filled while the entries are checked (one row per entry, file order)."""
+
+    n: int
+    failed: np.ndarray = field(init=False)
+    reasons: list[str | None] = field(init=False)
+    rot: np.ndarray = field(init=False)
+    tvec: np.ndarray = field(init=False)
+    qraw: np.ndarray = field(init=False)
+    extras: dict[str, np.ndarray] = field(init=False)
+
+    def __post_init__(self):
+        self.failed = np.zeros(self.n, bool)
+        self.reasons = [None] * self.n
+        self.rot = np.full((self.n, 3, 3), np.nan)
+        self.tvec = np.full((self.n, 3), np.nan)
+        self.qraw = np.full((self.n, 4), np.nan)
+        self.extras = {k: np.full(self.n, np.nan) for k in EXTRAS}
 
 
 def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
@@ -189,92 +223,8 @@ def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
             f'top level: field "predictions" must be an object keyed by "<scene>/<image id>", got {_kind(entries)}'
         )
         return None
-    n = len(entries)
-    ids: list[str] = []
-    failed = np.zeros(n, bool)
-    reasons: list[str | None] = []
-    rot = np.full((n, 3, 3), np.nan)
-    tvec = np.full((n, 3), np.nan)
-    qraw = np.full((n, 4), np.nan)
-    extras = {k: np.full(n, np.nan) for k in EXTRAS}
-    quats: list[tuple[int, np.ndarray]] = []
-    for i, (qid, entry) in enumerate(entries.items()):
-        ids.append(qid)
-        reasons.append(None)
-        where = f"predictions[{qid!r}]"
-        if not _valid_query_id(qid):
-            problems.append(
-                f'{where}: key must be "<scene>/<image id>" with [A-Za-z0-9._-] on each side, neither "." nor ".."'
-            )
-        if not isinstance(entry, dict):
-            problems.append(f'{where}: expected an object (a pose or {{"failed": true}}), got {_kind(entry)}')
-            continue
-        for key in entry:
-            if key not in ("qvec_wxyz", "rotation_matrix", "tvec", "failed", "reason", *EXTRAS):
-                problems.append(f"{where}: unknown field {key!r}")
-        for key in EXTRAS:
-            if key in entry:
-                v = _number(entry[key], f"{where}.{key}", problems)
-                if v is None:
-                    continue
-                if key == "focal_px" and v <= 0:
-                    problems.append(f"{where}.focal_px: must be > 0 pixels, got {v}")
-                elif key == "runtime_s" and v < 0:
-                    problems.append(f"{where}.runtime_s: must be >= 0 seconds, got {v}")
-                else:
-                    extras[key][i] = v
-        has_q, has_m, has_t = "qvec_wxyz" in entry, "rotation_matrix" in entry, "tvec" in entry
-        if "failed" in entry:
-            if entry["failed"] is not True:
-                problems.append(f"{where}.failed: must be true (omit it for a pose), got {entry['failed']!r}")
-            if has_q or has_m or has_t:
-                problems.append(f"{where}: a failure must not carry a pose (remove qvec_wxyz/rotation_matrix/tvec)")
-            reason = entry.get("reason")
-            if reason is not None and not isinstance(reason, str):
-                problems.append(f"{where}.reason: must be a string, got {_kind(reason)}")
-            failed[i] = True
-            reasons[i] = reason if isinstance(reason, str) else None
-            continue
-        if "reason" in entry:
-            problems.append(f'{where}.reason: only allowed with "failed": true')
-        if has_q and has_m:
-            problems.append(f"{where}: give either qvec_wxyz or rotation_matrix, not both")
-            continue
-        if not (has_q or has_m):
-            problems.append(f'{where}: no rotation: give qvec_wxyz, rotation_matrix, or "failed": true')
-        if not has_t:
-            problems.append(f"{where}.tvec: missing (cam_from_world translation, 3 numbers)")
-        else:
-            t = _vector(entry["tvec"], 3, f"{where}.tvec", problems)
-            if t is not None and np.abs(t).max() > MAX_ABS_TRANSLATION:
-                problems.append(
-                    f"{where}.tvec: |component| {np.abs(t).max():.3g} is above {MAX_ABS_TRANSLATION:g} (scene "
-                    'units): no pose of a scene; submit {"failed": true} for a query the method could not place'
-                )
-            elif t is not None:
-                tvec[i] = t
-        if has_q:
-            q = _vector(entry["qvec_wxyz"], 4, f"{where}.qvec_wxyz", problems)
-            if q is not None:
-                with np.errstate(over="ignore"):
-                    norm = float(np.linalg.norm(q))
-                if norm == 0.0:
-                    problems.append(f"{where}.qvec_wxyz: zero quaternion (norm 0)")
-                elif abs(norm - 1.0) > QUAT_NORM_TOL:
-                    problems.append(
-                        f"{where}.qvec_wxyz: norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL}); "
-                        "submit a unit quaternion (w, x, y, z)"
-                    )
-                else:
-                    qraw[i] = q
-                    quats.append((i, q))
-        elif has_m:
-            r = _matrix(entry["rotation_matrix"], f"{where}.rotation_matrix", problems)
-            if r is not None:
-                rot[i] = r
-    if quats:
-        idx = np.array([i for i, _ in quats])
-        rot[idx] = quat_wxyz_to_matrix(np.stack([q for _, q in quats]))
+    rows = _Rows(len(entries))
+    ids = _check_entries(entries, rows, problems)
     if problems:
         return None
     _schema_check(doc, problems)  # the shipped schema is the definition: nothing it rejects gets through
@@ -284,13 +234,159 @@ def _validate_document(doc: Any, problems: list[str]) -> Predictions | None:
         method=method.strip(),
         metadata=metadata,
         ids=ids,
-        failed=failed,
-        reasons=reasons,
-        rotations=rot,
-        translations=tvec,
-        raw_qvec=qraw,
-        extras=extras,
+        failed=rows.failed,
+        reasons=rows.reasons,
+        rotations=rows.rot,
+        translations=rows.tvec,
+        raw_qvec=rows.qraw,
+        extras=rows.extras,
     )
+
+
+def plain_numbers(v: Any, n: int) -> bool:
+    """A list of ``n`` JSON numbers (not booleans): the fast path's only type check."""
+    return type(v) is list and len(v) == n and _NUMBER_TYPES.issuperset(map(type, v))
+
+
+def _check_entries(entries: dict, rows: _Rows, problems: list[str]) -> list[str]:
+    """Check every entry and fill ``rows``; return the ids. Appends problems naming entry and field.
+
+    Plain quaternion poses take a fast path (types checked per entry, numbers checked vectorised); an entry
+    that fails any of those checks, and every other entry, takes :func:`_check_entry`, which names the problem.
+    """
+    ids = list(entries)
+    fast_i, fast_q, fast_t = [], [], []
+    fast_x: dict[str, list[tuple[int, Any]]] = {k: [] for k in EXTRAS}
+    for i, (qid, entry) in enumerate(entries.items()):
+        if not QUERY_ID.fullmatch(qid):
+            problems.append(f"predictions[{qid!r}]: key must be \"<scene>/<image id>\" with [A-Za-z0-9._-] on "
+                            'each side, neither "." nor ".."')  # fmt: skip
+        if (
+            type(entry) is dict
+            and entry.keys() <= FAST_KEYS
+            and plain_numbers(entry.get("qvec_wxyz"), 4)
+            and plain_numbers(entry.get("tvec"), 3)
+            and all(type(entry[k]) in (int, float) for k in EXTRAS if k in entry)
+        ):
+            fast_i.append(i)
+            fast_q.append(entry["qvec_wxyz"])
+            fast_t.append(entry["tvec"])
+            for k in EXTRAS:
+                if k in entry:
+                    fast_x[k].append((i, entry[k]))
+        else:
+            _check_entry(i, qid, entry, rows, problems)
+    slow = _fast_rows(np.array(fast_i, int), fast_q, fast_t, fast_x, rows)
+    for i in slow:  # the vectorised checks refused these: name their problems
+        _check_entry(i, ids[i], entries[ids[i]], rows, problems)
+    return ids
+
+
+def _fast_rows(idx: np.ndarray, qs: list, ts: list, xs: dict[str, list], rows: _Rows) -> list[int]:
+    """Fill the rows of fast-path entries whose numbers pass every check; return the others' row numbers."""
+    if len(idx) == 0:
+        return []
+    try:
+        q = np.array(qs, float).reshape(-1, 4)
+        t = np.array(ts, float).reshape(-1, 3)
+    except OverflowError:  # an integer beyond a float somewhere: let the entry checks name it
+        return idx.tolist()
+    with np.errstate(over="ignore", invalid="ignore"):
+        norm = np.linalg.norm(q, axis=1)
+        ok = np.isfinite(q).all(axis=1) & np.isfinite(t).all(axis=1) & (np.abs(t).max(axis=1) <= MAX_ABS_TRANSLATION)
+        ok &= (norm > 0) & (np.abs(norm - 1.0) <= QUAT_NORM_TOL)
+    pos = {int(i): k for k, i in enumerate(idx)}
+    extras = {}
+    for key, pairs in xs.items():
+        if not pairs:
+            continue
+        where = np.array([pos[i] for i, _ in pairs])
+        try:
+            v = np.array([x for _, x in pairs], float)
+        except OverflowError:
+            return idx.tolist()
+        good = np.isfinite(v) & (v > 0 if key == "focal_px" else v >= 0 if key == "runtime_s" else True)
+        ok[where[~good]] = False
+        extras[key] = (where, v)
+    good_rows = idx[ok]
+    rows.tvec[good_rows] = t[ok]
+    rows.qraw[good_rows] = q[ok]
+    rows.rot[good_rows] = quat_wxyz_to_matrix(q[ok])
+    for key, (where, v) in extras.items():
+        keep = ok[where]
+        rows.extras[key][idx[where[keep]]] = v[keep]
+    return idx[~ok].tolist()
+
+
+def _check_entry(i: int, qid: str, entry: Any, rows: _Rows, problems: list[str]) -> None:
+    """Check one entry field by field, fill row ``i``, append every problem (entry and field named)."""
+    where = f"predictions[{qid!r}]"
+    if not isinstance(entry, dict):
+        problems.append(f'{where}: expected an object (a pose or {{"failed": true}}), got {_kind(entry)}')
+        return
+    for key in entry:
+        if key not in ("qvec_wxyz", "rotation_matrix", "tvec", "failed", "reason", *EXTRAS):
+            problems.append(f"{where}: unknown field {key!r}")
+    for key in EXTRAS:
+        if key in entry:
+            v = _number(entry[key], f"{where}.{key}", problems)
+            if v is None:
+                continue
+            if key == "focal_px" and v <= 0:
+                problems.append(f"{where}.focal_px: must be > 0 pixels, got {v}")
+            elif key == "runtime_s" and v < 0:
+                problems.append(f"{where}.runtime_s: must be >= 0 seconds, got {v}")
+            else:
+                rows.extras[key][i] = v
+    has_q, has_m, has_t = "qvec_wxyz" in entry, "rotation_matrix" in entry, "tvec" in entry
+    if "failed" in entry:
+        if entry["failed"] is not True:
+            problems.append(f"{where}.failed: must be true (omit it for a pose), got {entry['failed']!r}")
+        if has_q or has_m or has_t:
+            problems.append(f"{where}: a failure must not carry a pose (remove qvec_wxyz/rotation_matrix/tvec)")
+        reason = entry.get("reason")
+        if reason is not None and not isinstance(reason, str):
+            problems.append(f"{where}.reason: must be a string, got {_kind(reason)}")
+        rows.failed[i] = True
+        rows.reasons[i] = reason if isinstance(reason, str) else None
+        return
+    if "reason" in entry:
+        problems.append(f'{where}.reason: only allowed with "failed": true')
+    if has_q and has_m:
+        problems.append(f"{where}: give either qvec_wxyz or rotation_matrix, not both")
+        return
+    if not (has_q or has_m):
+        problems.append(f'{where}: no rotation: give qvec_wxyz, rotation_matrix, or "failed": true')
+    if not has_t:
+        problems.append(f"{where}.tvec: missing (cam_from_world translation, 3 numbers)")
+    else:
+        t = _vector(entry["tvec"], 3, f"{where}.tvec", problems)
+        if t is not None and np.abs(t).max() > MAX_ABS_TRANSLATION:
+            problems.append(
+                f"{where}.tvec: |component| {np.abs(t).max():.3g} is above {MAX_ABS_TRANSLATION:g} (scene "
+                'units): no pose of a scene; submit {"failed": true} for a query the method could not place'
+            )
+        elif t is not None:
+            rows.tvec[i] = t
+    if has_q:
+        q = _vector(entry["qvec_wxyz"], 4, f"{where}.qvec_wxyz", problems)
+        if q is not None:
+            with np.errstate(over="ignore"):
+                norm = float(np.linalg.norm(q))
+            if norm == 0.0:
+                problems.append(f"{where}.qvec_wxyz: zero quaternion (norm 0)")
+            elif not abs(norm - 1.0) <= QUAT_NORM_TOL:
+                problems.append(
+                    f"{where}.qvec_wxyz: norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL}); "
+                    "submit a unit quaternion (w, x, y, z)"
+                )
+            else:
+                rows.qraw[i] = q
+                rows.rot[i] = quat_wxyz_to_matrix(q)
+    elif has_m:
+        r = _matrix(entry["rotation_matrix"], f"{where}.rotation_matrix", problems)
+        if r is not None:
+            rows.rot[i] = r
 
 
 @cache
@@ -303,7 +399,7 @@ def _validator():
 def _schema_check(doc: dict, problems: list[str]) -> None:
     entries = doc["predictions"]
     if len(entries) > SCHEMA_CHECK_MAX_ENTRIES:  # the hand-written checks above already cover every entry
-        keep = dict(list(entries.items())[:SCHEMA_CHECK_MAX_ENTRIES])
+        keep = dict(itertools.islice(entries.items(), SCHEMA_CHECK_MAX_ENTRIES))
         doc = {**doc, "predictions": keep}
     errors = sorted(_validator().iter_errors(doc), key=lambda e: [str(p) for p in e.absolute_path])
     for err in errors[:MAX_LISTED_PROBLEMS]:
@@ -313,16 +409,7 @@ def _schema_check(doc: dict, problems: list[str]) -> None:
 
 def valid_scene_name(name: str) -> bool:
     """A scene name or image id: [A-Za-z0-9._-], non-empty, and not "." or ".." (which leave the root)."""
-    return (
-        isinstance(name, str)
-        and name not in ("", ".", "..")
-        and all(c.isascii() and (c.isalnum() or c in "._-") for c in name)
-    )
-
-
-def _valid_query_id(qid: str) -> bool:
-    parts = qid.split("/")
-    return len(parts) == 2 and all(valid_scene_name(p) for p in parts)
+    return isinstance(name, str) and NAME.fullmatch(name) is not None
 
 
 def _strict_json(value: Any, where: str, problems: list[str]) -> None:
