@@ -60,8 +60,9 @@ def test_every_stage_finished_and_outputs_agree(tiny):
 @pytest.mark.parametrize("name", sorted(BASELINES))
 def test_every_baseline_is_scored(tiny, name, tmp_path):
     pred = run_baseline(name, tiny, out=tmp_path / f"{name}.json")
-    summary = evaluate(pred, root=tiny.dir.parent, out_dir=tmp_path / "eval")
-    assert "demo-tiny" in summary["scenes"]
+    summary = evaluate(pred, root=tiny.dir.parent, out_dir=tmp_path / "eval", truth="pipeline")
+    assert "demo-tiny" in summary["scenes"] and summary["truth"]["demo-tiny"]["kind"] == "pipeline"
+    assert summary["circular"] is (name == "sift_pnp")  # the ground-truth pipeline scored on its own truth
     per_query = pd.read_csv(tmp_path / "eval" / "per_query.csv")
     assert len(per_query) == len(json.loads(tiny.ground_truth("test").read_text())["queries"])
     localised = per_query[per_query.status == "localised"]

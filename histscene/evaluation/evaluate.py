@@ -138,8 +138,8 @@ def evaluate(
         if s["circular"]:
             other_warnings.append(
                 f"CIRCULAR: scene {name}: {pred.method!r} is the pipeline that made this ground truth "
-                f"({gt.path}); its score against it measures agreement with itself, not accuracy"
-                + ("" if gt.truth == "exact" else "; score it against an exact truth where one exists")
+                f"({gt.path}); its score against it measures agreement with itself, not accuracy "
+                "(score it against an exact truth where one exists)"
             )
         per_scene[name] = s
         pooled_parts["r"].append(res["r"])
