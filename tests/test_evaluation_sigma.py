@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -222,6 +223,9 @@ def test_ground_truth_pipeline_on_its_own_truth_is_marked_circular_everywhere(tm
     for tex in ("table2_mte_mae.tex", "table4_recall.tex"):
         t = (tmp_path / "lb" / tex).read_text()
         assert "sift\\_pnp$^\\dagger$" in t and "circular" in t and "Scored against" in t
+        spec = re.search(r"\\begin\{tabularx?\}(?:\{\\textwidth\})?\{([^}]*)\}", t).group(1)
+        ncols = sum(c.isalpha() for c in spec)  # the footnote rows span exactly the table's columns
+        assert set(re.findall(r"\\multicolumn\{(\d+)\}\{l\}", t)) == {str(ncols)}
     csv = pd.read_csv(tmp_path / "lb" / "results.csv")
     assert csv.groupby("method")["circular"].all().to_dict() == {"other": False, "sift_pnp": True}
     assert set(csv["truth"]) == {"pipeline"}

@@ -366,7 +366,7 @@ def latex_table4(summaries: list[dict]) -> str:
             rr, tt = (" & ".join(_heat(v, j, m["queries"]) for v, j in _recalls(m, g)) for g in GROUPS[:2])
             lines.append(f"{first} & {_tex_method(s, sc)} & {rr} && {tt} \\\\")
         lines.append("\\hline")
-    lines += [*_tex_notes(summaries, 4 + nr + nt, partial=_any_partial(summaries)), "\\end{tabular}", ""]
+    lines += [*_tex_notes(summaries, 3 + nr + nt, partial=_any_partial(summaries)), "\\end{tabular}", ""]
     return "\n".join(lines)
 
 
