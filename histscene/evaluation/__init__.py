@@ -16,10 +16,10 @@ from histscene.evaluation.predictions import (
     PredictionsError,
     load_predictions,
     parse_predictions,
-    write_predictions,
 )
 from histscene.evaluation.report import format_summary
 from histscene.evaluation.thresholds import DEFAULT_THRESHOLDS, EVALUATOR_VERSION, Thresholds
+from histscene.evaluation.writing import write_predictions
 
 __all__ = [
     "DEFAULT_THRESHOLDS",

@@ -20,8 +20,8 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path, PurePosixPath
 
-from histscene.evaluation.predictions import write_predictions
 from histscene.evaluation.thresholds import QUAT_NORM_TOL
+from histscene.evaluation.writing import write_predictions
 from histscene.geometry import Pose
 
 

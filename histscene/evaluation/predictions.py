@@ -1,4 +1,4 @@
-"""The predictions format ``histscene-predictions/1``: validation, loading and writing.
+"""The predictions format ``histscene-predictions/1``: validation and loading (writing: ``writing.py``).
 
 A predictions file is one JSON object (the shipped JSON Schema ``predictions.schema.json`` is the
 definition; docs/EVALUATION.md has an example)::
@@ -35,8 +35,7 @@ from histscene.evaluation.thresholds import (
     QUAT_NORM_TOL,
     ROTATION_ORTHO_TOL,
 )
-from histscene.geometry import Pose, quat_wxyz_to_matrix
-from histscene.layout import atomic_path
+from histscene.geometry import quat_wxyz_to_matrix
 
 FORMAT = "histscene-predictions/1"
 CONVENTION = "cam_from_world, OpenCV axes (x right, y down, z forward), quaternion (w, x, y, z), scene ENU, m"
@@ -487,53 +486,3 @@ def _matrix(v: Any, where: str, problems: list[str]) -> np.ndarray | None:
         problems.append(f"{where}: determinant {det:.3f} (a reflection); a rotation has determinant +1")
         return None
     return r
-
-
-# --------------------------------------------------------------------------- writing
-
-
-def write_predictions(
-    path: str | os.PathLike,
-    method: str,
-    poses: dict[str, Pose | None],
-    *,
-    metadata: dict | None = None,
-    reasons: dict[str, str] | None = None,
-    extras: dict[str, dict[str, float]] | None = None,
-) -> Path:
-    """Write a ``histscene-predictions/1`` file atomically and return its path.
-
-    poses: ``"<scene>/<image id>"`` -> cam_from_world :class:`~histscene.geometry.Pose` (scene ENU, metres),
-    or None for an explicit failure. reasons: optional failure reason per query id. extras: optional per
-    query id ``{"focal_px": .., "confidence": .., "runtime_s": ..}``. The written file is validated on the
-    way out, so a method cannot write something the evaluator would refuse.
-    """
-    entries: dict[str, dict] = {}
-    for qid, pose in poses.items():
-        if pose is None:
-            e: dict = {"failed": True}
-            if reasons and qid in reasons:
-                e["reason"] = str(reasons[qid])
-        else:
-            e = {
-                "qvec_wxyz": [float(v) for v in pose.qvec_wxyz],
-                "tvec": [float(v) for v in np.asarray(pose.translation, float)],
-            }
-        for k, v in ((extras or {}).get(qid) or {}).items():
-            if k not in EXTRAS:
-                raise ValueError(f"{qid}: unknown extra {k!r}; allowed: {', '.join(EXTRAS)}")
-            e[k] = float(v)
-        entries[qid] = e
-    doc = {
-        "format": FORMAT,
-        "method": method,
-        "metadata": dict(metadata or {}),
-        "convention": CONVENTION,
-        "predictions": entries,
-    }
-    text = json.dumps(doc, indent=1, allow_nan=True) + "\n"
-    parse_predictions(text, source=f"write_predictions({path})")
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
-    return path
