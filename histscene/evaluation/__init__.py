@@ -9,16 +9,17 @@ Public API::
 See docs/EVALUATION.md for the predictions format, the metrics and the output files.
 """
 
-from histscene.evaluation.evaluate import evaluate, format_summary
+from histscene.evaluation.evaluate import evaluate
 from histscene.evaluation.predictions import (
     FORMAT,
     Predictions,
     PredictionsError,
     load_predictions,
     parse_predictions,
-    write_predictions,
 )
+from histscene.evaluation.report import format_summary
 from histscene.evaluation.thresholds import DEFAULT_THRESHOLDS, EVALUATOR_VERSION, Thresholds
+from histscene.evaluation.writing import write_predictions
 
 __all__ = [
     "DEFAULT_THRESHOLDS",

@@ -21,8 +21,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path, PurePosixPath
 
 from histscene.errors import HistsceneError
-from histscene.evaluation.predictions import write_predictions
 from histscene.evaluation.thresholds import QUAT_NORM_TOL
+from histscene.evaluation.writing import write_predictions
 from histscene.geometry import Pose
 
 
