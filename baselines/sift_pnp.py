@@ -13,12 +13,12 @@ import time
 
 from baselines.registry import BaselineOutput, query_ids
 from histscene.build.align import read_alignment
-from histscene.build.images import read_grey
 from histscene.build.ingest import read_manifest
+from histscene.build.point_index import PointIndex
 from histscene.build.reconstruct import load_model
-from histscene.build.register import PointIndex, ground_height, register_image
+from histscene.build.register import ground_height, register_image
 from histscene.config import load_config
-from histscene.geometry import Pose
+from histscene.io import read_grey
 from histscene.layout import SceneLayout
 
 CAVEAT = (
@@ -42,10 +42,10 @@ def predict(*, layout: SceneLayout, split: str = "test", naive: bool = False) ->
         t0 = time.perf_counter()
         rec = register_image(read_grey(layout.abs(historic.loc[image_id, "path"])), index, cfg, metric=metric,
                              ground_z=ground_z)  # fmt: skip
-        if rec["status"] == "registered":
-            poses[q] = Pose.from_qt(rec["qvec_wxyz"], rec["tvec"])
-            extras[q] = {"focal_px": rec["focal_px"], "runtime_s": time.perf_counter() - t0}
+        if rec.status == "registered":
+            poses[q] = rec.pose()
+            extras[q] = {"focal_px": rec.focal_px, "runtime_s": time.perf_counter() - t0}
         else:
             poses[q] = None
-            reasons[q] = rec.get("failure_reason", "failed")
+            reasons[q] = rec.failure_reason or "failed"
     return BaselineOutput(poses=poses, reasons=reasons, extras=extras, metadata={"caveat": CAVEAT, "naive": naive})

@@ -34,8 +34,9 @@ import numpy as np
 import pycolmap
 
 from histscene.build.ingest import read_manifest
-from histscene.build.register import extract_sift, mutual_ratio_matches, preprocess
+from histscene.build.matching import mutual_ratio_matches
 from histscene.build.rigs import pano_groups
+from histscene.build.sift import extract_sift, preprocess
 from histscene.config import RegisterConfig, load_config
 from histscene.geometry import Pose, geodetic_to_enu
 from histscene.layout import SceneLayout, write_json

@@ -29,12 +29,14 @@ import pandas as pd
 from tqdm import tqdm
 
 from histscene.build.align import read_alignment
-from histscene.build.images import read_grey, read_rgb
 from histscene.build.ingest import read_manifest
+from histscene.build.point_index import PointIndex
+from histscene.build.propagation import propagate
 from histscene.build.reconstruct import load_model
-from histscene.build.register import PointIndex, ground_height, propagate, register_image
+from histscene.build.register import ground_height, register_image
 from histscene.config import load_config
 from histscene.geometry import Pose
+from histscene.io import read_grey, read_rgb
 from histscene.layout import SceneLayout, read_json, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -89,18 +91,22 @@ def run_variant(name, cfg, manifest, layout, index, metric, ground_z, truth) -> 
         keeps[row.image_id] = {}
         grey = read_grey(layout.abs(row.path))
         rec = register_image(grey, index, cfg, metric=metric, ground_z=ground_z, keep=keeps[row.image_id])
-        rec["seconds"] = round(time.perf_counter() - t0, 2)
-        rec["reached"] = "direct" if rec["status"] == "registered" else None
+        rec.seconds = round(time.perf_counter() - t0, 2)
         records[row.image_id] = rec
+    reached = {i: "direct" if r.status == "registered" else None for i, r in records.items()}
+    propagation_s = None
     if cfg.propagate:
         t0 = time.perf_counter()
-        before = {i: r["status"] for i, r in records.items()}
+        before = {i: r.status for i, r in records.items()}
         propagate(keeps, records, index, cfg, metric=metric, ground_z=ground_z)
         for i, r in records.items():
-            r.setdefault("seconds", 0.0)
-            if before[i] != "registered" and r["status"] == "registered":
-                r["reached"] = "through historic"
-        records[next(iter(records))]["propagation_seconds"] = round(time.perf_counter() - t0, 1)
+            r.seconds = 0.0 if r.seconds is None else r.seconds
+            if before[i] != "registered" and r.status == "registered":
+                reached[i] = "through historic"
+        propagation_s = round(time.perf_counter() - t0, 1)
+    records = {i: {**r.to_json(), "reached": reached[i]} for i, r in records.items()}
+    if propagation_s is not None:
+        records[next(iter(records))]["propagation_seconds"] = propagation_s
     for row in manifest.itertuples():
         rec = records[row.image_id]
         if truth is not None and rec["status"] == "registered" and row.image_id in truth:

@@ -9,7 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from histscene.build.register import PointIndex, acceptance, propagate, solve_pose
+from histscene.build.point_index import PointIndex
+from histscene.build.pose_solve import Registration, acceptance, feature_scale, solve_pose
+from histscene.build.propagation import propagate
 from histscene.build.rigs import (
     cam_from_enu_heading,
     duplicate_primary,
@@ -162,7 +164,7 @@ def test_acceptance_rule_refuses_each_failure_reason():
     # camera at the origin looking along +z: OpenCV z forward maps to ENU up -> "looks at the sky"
     level = _look(np.array([0.0, 0, 1.6]), np.array([0.0, 10, 1.6]))
     good = _rec(qvec_wxyz=level.qvec_wxyz.tolist(), tvec=level.translation.tolist())
-    assert acceptance(good, cfg, metric=True, ground_z=0.0) == []
+    assert acceptance(Registration(**good), cfg, metric=True, ground_z=0.0) == []
     cases = {
         "inliers": {"num_inliers": 10},
         "inlier ratio": {"inlier_ratio": 0.05},
@@ -173,32 +175,32 @@ def test_acceptance_rule_refuses_each_failure_reason():
         "weak perspective": {"depth_spread": 0.01},
     }
     for word, change in cases.items():
-        reasons = acceptance({**good, **change}, cfg, metric=True, ground_z=0.0)
+        reasons = acceptance(Registration(**{**good, **change}), cfg, metric=True, ground_z=0.0)
         assert len(reasons) == 1 and word in reasons[0], (word, reasons)
     # a distant view's centre σ is also given relative to its distance, so a reader sees why it is uncertain
-    reasons = acceptance({**good, "centre_std_m": 2.0, "distance_m": 80.0}, cfg, metric=True, ground_z=0.0)
+    reasons = acceptance(
+        Registration(**{**good, "centre_std_m": 2.0, "distance_m": 80.0}), cfg, metric=True, ground_z=0.0
+    )
     assert reasons == ["camera centre uncertain (σ 2.00 m, 2.5 % of its 80 m distance > 1.0 m)"]
     below = _look(np.array([0.0, 0, -20.0]), np.array([0.0, 10, -20.0]))
     bad = {**good, "qvec_wxyz": below.qvec_wxyz.tolist(), "tvec": below.translation.tolist()}
-    assert any("above the ground" in r for r in acceptance(bad, cfg, metric=True, ground_z=0.0))
+    assert any("above the ground" in r for r in acceptance(Registration(**bad), cfg, metric=True, ground_z=0.0))
 
 
 def test_the_rmse_bound_is_in_the_pixels_the_features_were_detected_in():
     """A scan stored at 2048 px whose features were detected at 1024 px is judged like the same scan at 1024 px."""
-    from histscene.build.register import feature_scale
-
     cfg = RegisterConfig()
     level = _look(np.array([0.0, 0, 1.6]), np.array([0.0, 10, 1.6]))
     pose = {"qvec_wxyz": level.qvec_wxyz.tolist(), "tvec": level.translation.tolist()}
     assert feature_scale(2048, 1536, 1024) == 2.0 and feature_scale(640, 480, 1024) == 1.0
     small = _rec(**pose, reproj_rmse_px=2.5, focal_px=800.0, width=1024, height=768)
     large = _rec(**pose, reproj_rmse_px=5.0, focal_px=1600.0, width=2048, height=1536, feature_scale=2.0)
-    assert acceptance(small, cfg, metric=True, ground_z=0.0) == []
-    assert acceptance(large, cfg, metric=True, ground_z=0.0) == []
+    assert acceptance(Registration(**small), cfg, metric=True, ground_z=0.0) == []
+    assert acceptance(Registration(**large), cfg, metric=True, ground_z=0.0) == []
     # without the scale (features detected at full resolution) 5 px is over the 3 px bound
-    reasons = acceptance({**large, "feature_scale": 1.0}, cfg, metric=True, ground_z=0.0)
+    reasons = acceptance(Registration(**{**large, "feature_scale": 1.0}), cfg, metric=True, ground_z=0.0)
     assert len(reasons) == 1 and "RMSE" in reasons[0]
-    reasons = acceptance({**large, "reproj_rmse_px": 7.0}, cfg, metric=True, ground_z=0.0)
+    reasons = acceptance(Registration(**{**large, "reproj_rmse_px": 7.0}), cfg, metric=True, ground_z=0.0)
     assert len(reasons) == 1 and "3.50 px at the features' scale" in reasons[0]
 
 
@@ -245,18 +247,17 @@ def test_solve_pose_with_guided_matching_grows_a_few_direct_matches_to_the_whole
     q_desc = np.clip(desc.astype(int) + rng.integers(-6, 7, desc.shape), 0, 255).astype(np.uint8)
     direct = np.arange(40)
     cfg = RegisterConfig()
-    plain = solve_pose({"width": 640, "height": 480}, kp, direct, direct, index, cfg, metric=True, ground_z=0.0)
+    plain = solve_pose(Registration(width=640, height=480), kp, direct, direct, index, cfg, metric=True, ground_z=0.0)
     keep: dict = {}
-    rec = solve_pose({"width": 640, "height": 480}, kp, direct, direct, index, cfg, metric=True, ground_z=0.0,
+    rec = solve_pose(Registration(width=640, height=480), kp, direct, direct, index, cfg, metric=True, ground_z=0.0,
                      keep=keep, desc=q_desc)  # fmt: skip
-    assert plain["num_pose_inliers"] == 40 and "guided_rounds" not in plain
-    assert rec["status"] == "registered", rec.get("failure_reason")
-    assert rec["num_inliers"] == 40 and rec["num_pose_inliers"] > 0.8 * n
+    assert plain.num_pose_inliers == 40 and plain.guided_rounds is None
+    assert rec.status == "registered", rec.failure_reason
+    assert rec.num_inliers == 40 and rec.num_pose_inliers > 0.8 * n
     assert np.mean(keep["inlier_q"] == keep["inlier_pid"]) > 0.99
-    est = Pose.from_qt(rec["qvec_wxyz"], rec["tvec"])
-    err = np.linalg.norm(est.centre - truth.centre)
-    assert err < 0.3 and err < np.linalg.norm(Pose.from_qt(plain["qvec_wxyz"], plain["tvec"]).centre - truth.centre)
-    assert rec["centre_std_m"] < 0.5 * plain["centre_std_m"]
+    err = np.linalg.norm(rec.pose().centre - truth.centre)
+    assert err < 0.3 and err < np.linalg.norm(plain.pose().centre - truth.centre)
+    assert rec.centre_std_m < 0.5 * plain.centre_std_m
 
 
 def test_propagation_registers_a_photo_through_a_registered_historic_photo():
@@ -287,7 +288,10 @@ def test_propagation_registers_a_photo_through_a_registered_historic_photo():
             "pid": np.arange(20),
         },
     }
-    records = {"src": {"status": "registered"}, "tgt": {"status": "failed", "width": 640, "height": 480}}
+    records = {
+        "src": Registration(width=640, height=480, status="registered"),
+        "tgt": Registration(width=640, height=480),
+    }
     unanchored = {k: dict(v) for k, v in keeps.items()}
     unanchored["tgt"].update(q=np.zeros(0, int), pid=np.zeros(0, int))
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
@@ -295,17 +299,19 @@ def test_propagation_registers_a_photo_through_a_registered_historic_photo():
                        matcher)  # fmt: skip
     added = propagate(keeps, records, index, RegisterConfig(), metric=True, ground_z=0.0)
     rec = records["tgt"]
-    assert added == 1 and rec["status"] == "registered", rec.get("failure_reason")
-    est = Pose.from_qt(rec["qvec_wxyz"], rec["tvec"])
-    assert np.linalg.norm(est.centre - tgt_pose.centre) < 0.3
-    assert rec["focal_px"] == pytest.approx(700.0, rel=0.02)
-    assert rec["via"]["src"] > 0.8 * n
+    assert added == 1 and rec.status == "registered", rec.failure_reason
+    assert np.linalg.norm(rec.pose().centre - tgt_pose.centre) < 0.3
+    assert rec.focal_px == pytest.approx(700.0, rel=0.02)
+    assert rec.via["src"] > 0.8 * n
     assert len(keeps["tgt"]["inlier_q"]) > 0.8 * n  # it can anchor others in the next round
-    assert rec["direct_inliers"] == 20
+    assert rec.direct_inliers == 20
 
-    records = {"src": {"status": "registered"}, "tgt": {"status": "failed", "width": 640, "height": 480}}
+    records = {
+        "src": Registration(width=640, height=480, status="registered"),
+        "tgt": Registration(width=640, height=480),
+    }
     assert propagate(unanchored, records, index, RegisterConfig(), metric=True, ground_z=0.0) == 0
-    assert "propagation_failure" in records["tgt"] and "direct" in records["tgt"]["propagation_failure"]
+    assert records["tgt"].propagation_failure is not None and "direct" in records["tgt"].propagation_failure
 
 
 def test_propagation_refuses_when_the_carried_tracks_are_inconsistent():
@@ -326,12 +332,15 @@ def test_propagation_refuses_when_the_carried_tracks_are_inconsistent():
         },  # fmt: skip
         "tgt": {"kp": _project(tgt_pose, 700.0, c, pts), "desc": desc, "q": np.zeros(0, int), "pid": np.zeros(0, int)},
     }
-    records = {"src": {"status": "registered"}, "tgt": {"status": "failed", "width": 640, "height": 480}}
+    records = {
+        "src": Registration(width=640, height=480, status="registered"),
+        "tgt": Registration(width=640, height=480),
+    }
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
     index = PointIndex(np.zeros((0, 128), np.float32), np.zeros(0, int), np.zeros(0, int), dict(enumerate(pts)),
                        matcher)  # fmt: skip
     assert propagate(keeps, records, index, RegisterConfig(), metric=True, ground_z=0.0) == 0
-    assert records["tgt"]["status"] != "registered"
+    assert records["tgt"].status != "registered"
 
 
 def test_cam_from_enu_heading_looks_along_the_heading():

@@ -11,8 +11,8 @@ import logging
 
 import pandas as pd
 
-from histscene.build.images import ImageError, check_image
 from histscene.config import SceneConfig
+from histscene.io import ImageError, check_image
 from histscene.layout import ROLES, SceneLayout, write_json, write_parquet
 from histscene.sources import MANIFEST_COLUMNS, get_source, manifest_frame
 

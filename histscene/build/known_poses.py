@@ -72,7 +72,7 @@ def can_use_known_poses(manifest: pd.DataFrame) -> bool:
     return bool(with_pano >= 0.5 and posed >= 0.5)
 
 
-def _group_gps_centres(manifest: pd.DataFrame, origin, height_m: float) -> tuple[dict, dict]:
+def group_gps_centres(manifest: pd.DataFrame, origin, height_m: float) -> tuple[dict, dict]:
     """(path -> panorama group, group -> (3,) mean GPS centre in ENU metres, ``height_m`` above the origin)."""
     groups = pano_groups(manifest)
     by_group: dict[str, list[np.ndarray]] = {}
@@ -97,7 +97,7 @@ def _initial_rig_poses(
     """
     rotations = rotations or {}
     rows = manifest.set_index("path")
-    groups, group_centre = _group_gps_centres(manifest, origin, height_m)
+    groups, group_centre = group_gps_centres(manifest, origin, height_m)
     out: dict[int, np.ndarray] = {}
     for frame_id, frame in recon.frames.items():
         ref_cam = frame.rig.ref_sensor_id.id
@@ -327,7 +327,7 @@ def _gps_by_image(recon: pycolmap.Reconstruction, manifest: pd.DataFrame, origin
 
     All frames of a panorama share its mean GPS position; images without GPS are left out.
     """
-    groups, centre = _group_gps_centres(manifest, origin, height_m)
+    groups, centre = group_gps_centres(manifest, origin, height_m)
     return {
         image_id: centre[groups[image.name]]
         for image_id, image in recon.images.items()

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from histscene.build.images import IMAGE_SUFFIXES, sha256_file
 from histscene.config import SceneConfig, SourceConfig, from_dict
+from histscene.io import IMAGE_SUFFIXES, sha256_file
 from histscene.layout import SceneLayout, atomic_path
 
 log = logging.getLogger("histscene.sources.local")

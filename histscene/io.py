@@ -1,4 +1,4 @@
-"""Image reading shared by the build stages: full decode checks, greyscale loading, file hashing."""
+"""Image files shared by every stage: full decode checks, greyscale and RGB reading, SHA-256 of a file."""
 
 from __future__ import annotations
 

@@ -1,0 +1,145 @@
+"""ALIKED keypoints matched by LightGlue (kornia's models), loaded from checkpoint files; the features' disk cache."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from histscene.build.learned.weights import PUBLISHED_SHA256, WEIGHT_FILES, weight_paths
+from histscene.build.matching import fundamental_inliers
+from histscene.config import RegisterConfig
+from histscene.io import read_rgb, sha256_file
+from histscene.layout import SceneLayout, atomic_path
+
+log = logging.getLogger("histscene.build.learned")
+
+
+@dataclass
+class Features:
+    kp: np.ndarray  # (N, 2) px in the original image, COLMAP's convention (the first pixel's centre at 0.5)
+    desc: np.ndarray  # (N, 128) float32, L2-normalised
+    size: tuple[int, int]  # (width, height) of the original image
+
+
+class LearnedMatcher:
+    """ALIKED-n16 + LightGlue, loaded from checkpoint files (every parameter must be in them)."""
+
+    def __init__(self, cfg: RegisterConfig) -> None:
+        import kornia.feature as KF
+        import torch
+
+        from histscene.neural.train import pick_device
+
+        paths = weight_paths(cfg)
+        self.torch = torch
+        self.device = pick_device(None if cfg.learned_device == "auto" else cfg.learned_device)
+        self.cfg = cfg
+        self.extractor = KF.ALIKED(
+            model_name="aliked-n16", max_num_keypoints=cfg.learned_max_keypoints, detection_threshold=0.0
+        )
+        self.matcher = KF.LightGlue(features=None, input_dim=128)
+        for name, net in (("extractor", self.extractor), ("matcher", self.matcher)):
+            try:
+                state = torch.load(paths[name], map_location="cpu", weights_only=True)
+                got = net.load_state_dict(state, strict=False)
+            except Exception as exc:  # a truncated or foreign file
+                raise ValueError(f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint ({exc})") from exc
+            # every parameter must come from the file; only buffers derived from them may be absent
+            derived = {n for n, _ in net.named_buffers()}
+            missing = [k for k in got.missing_keys if k not in derived]
+            if missing or got.unexpected_keys:
+                raise ValueError(
+                    f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint (missing {missing[:3]}, "
+                    f"unexpected {list(got.unexpected_keys)[:3]})"
+                )
+            net.eval().to(self.device)
+        self.weights = {}
+        for path in paths.values():
+            digest = sha256_file(path)
+            published = PUBLISHED_SHA256.get(path.name) == digest
+            if not published:
+                log.warning(f"{path}: not the published {path.name} (sha256 {digest[:12]}…); results say so")
+            self.weights[path.name] = {"path": str(path), "sha256": digest, "published": published}
+
+    def extract(self, rgb: np.ndarray, max_side: int) -> Features:
+        """ALIKED features of an RGB uint8 image, downscaled so that its long side is at most ``max_side``."""
+        h, w = rgb.shape[:2]
+        s = min(1.0, max_side / max(h, w))
+        img = cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA) if s < 1 else rgb
+        t = self.torch.from_numpy(np.array(img, np.uint8)).permute(2, 0, 1)[None].float().div(255).to(self.device)
+        with self.torch.inference_mode():
+            f = self.extractor(t)[0]
+        scale = np.array([w / img.shape[1], h / img.shape[0]])
+        # kornia: pixel centres at integers; COLMAP (the model's cameras, PnP): the first centre at 0.5
+        kp = (f.keypoints.cpu().numpy().astype(np.float64) + 0.5) * scale
+        return Features(kp, f.descriptors.cpu().numpy().astype(np.float32), (w, h))
+
+    def match(self, a: Features, b: Features) -> np.ndarray:
+        """LightGlue matches (M, 2) of keypoint indices a -> b."""
+        if len(a.kp) < 2 or len(b.kp) < 2:
+            return np.zeros((0, 2), int)
+        t = self.torch
+
+        def side(f: Features) -> dict:
+            return {
+                "keypoints": t.from_numpy(f.kp).float()[None].to(self.device),
+                "descriptors": t.from_numpy(f.desc)[None].to(self.device),
+                "image_size": t.tensor([f.size], dtype=t.float32, device=self.device),
+            }
+
+        with t.inference_mode():
+            out = self.matcher({"image0": side(a), "image1": side(b)})
+        return out["matches"][0].cpu().numpy().astype(int)
+
+
+def verified_match(matcher, a: Features, b: Features, max_error_px: float) -> tuple[int, np.ndarray]:
+    """``matcher.match(a, b)``: (its match count, the (M, 2) matches that fit one fundamental matrix (MAGSAC))."""
+    m = matcher.match(a, b)
+    if len(m) < 8:
+        return len(m), m[:0]
+    inliers = fundamental_inliers(a.kp[m[:, 0]], b.kp[m[:, 1]], max_error_px, confidence=0.999)
+    return len(m), (m[inliers] if inliers is not None else m[:0])
+
+
+def mutual_neighbours(a: np.ndarray, b: np.ndarray, min_similarity: float = 0.75) -> int:
+    """Number of mutual nearest neighbours between two sets of L2-normalised descriptors (retrieval score)."""
+    if len(a) == 0 or len(b) == 0:
+        return 0
+    sim = a @ b.T
+    ab, ba = sim.argmax(1), sim.argmax(0)
+    mutual = ba[ab] == np.arange(len(a))
+    return int((mutual & (sim[np.arange(len(a)), ab] >= min_similarity)).sum())
+
+
+def features_tag(cfg: RegisterConfig) -> str:
+    """What makes two runs' learned features the same: extractor, keypoint budget, image size."""
+    return f"aliked-n16/{cfg.learned_max_keypoints}/{cfg.learned_max_side}"
+
+
+def cached_features(layout: SceneLayout, name: str, matcher: LearnedMatcher) -> Features:
+    """ALIKED features of the scene image ``name`` (path relative to the scene folder), cached on disk."""
+    tag = features_tag(matcher.cfg)
+    path = layout.learned_features / f"{Path(name).stem}.npz"
+    f = _load_features(path, tag)
+    if f is None:
+        f = matcher.extract(read_rgb(layout.abs(name)), matcher.cfg.learned_max_side)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, kp=f.kp, desc=f.desc, size=np.array(f.size), tag=np.array(tag))
+    return f
+
+
+def _load_features(path: Path, tag: str) -> Features | None:
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as d:
+            if str(d["tag"]) != tag:
+                return None
+            return Features(d["kp"], d["desc"], tuple(int(v) for v in d["size"]))
+    except (OSError, ValueError, KeyError):
+        return None  # damaged: recomputed
