@@ -24,8 +24,8 @@ import pandas as pd
 import pycolmap
 from scipy.optimize import minimize_scalar
 
-from histscene.build.reconstruct import pair_homography
-from histscene.build.rigs import cam_from_enu_heading, heading_ranges, nearest_rotation, pano_groups
+from histscene.build.pano_rotations import nearest_rotation, pair_homography
+from histscene.build.rigs import cam_from_enu_heading, heading_ranges, pano_groups
 from histscene.layout import SceneLayout, write_json
 
 RESULTS = Path(__file__).parent / "results"

@@ -154,7 +154,7 @@ def test_reconstruction_repeats_exactly(tiny, tmp_path):
 
 
 def test_matching_in_several_processes_gives_the_matches_of_one(tiny, tmp_path):
-    from histscene.build.reconstruct import match_pairs
+    from histscene.build.sfm_features import match_pairs
 
     pairs = [tuple(line.split()) for line in tiny.pairs.read_text().splitlines()]
     assert len(pairs) >= 200  # enough for two processes

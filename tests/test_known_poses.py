@@ -9,7 +9,8 @@ import pytest
 from PIL import Image
 
 from histscene.build import align, ingest, reconstruct
-from histscene.build.known_poses import _epipolar_matches, can_use_known_poses, rotation_at_centre
+from histscene.build.epipolar_rematch import epipolar_matches
+from histscene.build.known_poses import can_use_known_poses, rotation_at_centre
 from histscene.build.rigs import cam_from_enu_heading
 from histscene.build.run import local_scene_config
 from histscene.config import ReconstructConfig
@@ -139,12 +140,12 @@ def test_guided_matching_keeps_only_epipolar_consistent_descriptor_matches():
     e = np.array([[0, -t2[2], t2[1]], [t2[2], 0, -t2[0]], [-t2[1], t2[0], 0]]) @ r2
     fmat = np.linalg.inv(k).T @ e @ np.linalg.inv(k)
     cfg = ReconstructConfig()
-    matches = _epipolar_matches(x1.astype(np.float32), desc, xy2, d2, fmat / np.linalg.norm(fmat), cfg)
+    matches = epipolar_matches(x1.astype(np.float32), desc, xy2, d2, fmat / np.linalg.norm(fmat), cfg)
     assert len(matches) >= 150  # of 200 (points whose epipolar bands cross keep a second candidate)
     assert np.all(matches[:, 0] == matches[:, 1])  # every match is the true one: no decoy (index >= 200)
     # a wrong pose (camera 2 yawed 20° more) puts the true correspondences off the band
     wrong = fmat @ (k @ cam_from_enu_heading(20.0) @ np.linalg.inv(k))
-    assert len(_epipolar_matches(x1.astype(np.float32), desc, xy2, d2, wrong / np.linalg.norm(wrong), cfg)) < 20
+    assert len(epipolar_matches(x1.astype(np.float32), desc, xy2, d2, wrong / np.linalg.norm(wrong), cfg)) < 20
 
 
 def test_rotation_at_a_known_centre_from_two_point_ransac():
@@ -286,7 +287,7 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
     by the same small rotation; no frame turns against another.
     """
     from histscene.build.known_poses import reconstruct_known_poses
-    from histscene.build.reconstruct import homography_rotations
+    from histscene.build.pano_rotations import homography_rotations
 
     cfg, layout, _ = panorama_scene
     if not layout.database.exists():
@@ -318,7 +319,7 @@ def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(pan
     homography to the p4 frame it shares the most matches with, and joins the p4 rig."""
     import shutil
 
-    from histscene.build.reconstruct import sibling_rotations
+    from histscene.build.pano_rotations import sibling_rotations
     from histscene.build.rigs import heading_of, write_pano_rigs
 
     cfg, layout, _ = panorama_scene

@@ -9,18 +9,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from histscene.build.pano_rotations import focal_from_rotation, yaw_from_rotation_homography
 from histscene.build.point_index import PointIndex
 from histscene.build.pose_solve import Registration, acceptance, feature_scale, solve_pose
 from histscene.build.propagation import propagate
-from histscene.build.rigs import (
-    cam_from_enu_heading,
-    duplicate_primary,
-    focal_from_rotation,
-    pano_groups,
-    pano_pairs,
-    write_pano_rigs,
-    yaw_from_rotation_homography,
-)
+from histscene.build.rigs import cam_from_enu_heading, duplicate_primary, pano_groups, pano_pairs, write_pano_rigs
 from histscene.config import RegisterConfig
 from histscene.geometry import Pose
 

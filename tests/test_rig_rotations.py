@@ -1,5 +1,5 @@
-"""Rotations of panorama frames from their sibling homographies (rigs.panorama_rotations,
-reconstruct.homography_rotations): relative rotations averaged, the vertical taken from their common axis."""
+"""Rotations of panorama frames from their sibling homographies (pano_rotations.panorama_rotations,
+pano_rotations.homography_rotations): relative rotations averaged, the vertical taken from their common axis."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import pycolmap
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from histscene.build.reconstruct import extraction_options, homography_rotations
-from histscene.build.rigs import cam_from_enu_heading, panorama_rotations
+from histscene.build.pano_rotations import homography_rotations, panorama_rotations
+from histscene.build.rigs import cam_from_enu_heading
+from histscene.build.sfm_features import extraction_options
 from histscene.demo import build_scene, render_view
 from histscene.geometry import Pose, rotation_angle_deg
 

@@ -1,4 +1,4 @@
-"""Panorama structure of street-level frames: groups, duplicates, stitch-aware pairs and focal self-calibration.
+"""Panorama structure of street-level frames: groups, duplicates, stitch-aware pairs and camera rigs.
 
 Street View style sources cut several frames (headings) out of one panorama: they share one camera centre, so
 pairs inside a panorama are pure rotations (no triangulation, but exact relative orientation) and every useful
@@ -12,8 +12,10 @@ panorama (they are all at distance 0) and the model falls apart into fragments. 
   same pose at the cost of one pair);
 - :func:`pano_pairs` pairs all frames of one panorama with each other and with all frames of the
   ``neighbours`` nearest other panoramas (GPS, within ``max_distance_m``);
-- :func:`focal_from_rotation` recovers the focal length from the homography of a pure-rotation pair
-  (``K⁻¹ H K`` must be a rotation), so every frame gets a focal prior even without EXIF.
+- :func:`write_pano_rigs` models each panorama as a camera rig (one centre).
+
+Rotations and focal lengths from the pure-rotation homographies inside a panorama:
+:mod:`histscene.build.pano_rotations`.
 """
 
 from __future__ import annotations
@@ -22,9 +24,6 @@ import json
 
 import numpy as np
 import pandas as pd
-from scipy.spatial.transform import Rotation
-
-from histscene.geometry import rotation_angle_deg
 
 
 def _extra(row) -> dict:
@@ -141,43 +140,6 @@ def pano_pairs(
     return pairs
 
 
-def _rotation_defect(h: np.ndarray, f: float, c: np.ndarray) -> float:
-    """How far ``K⁻¹ H K`` (scaled to unit determinant) is from a rotation (Frobenius norm of M Mᵀ − I)."""
-    k = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
-    m = np.linalg.inv(k) @ h @ k
-    det = np.linalg.det(m)
-    if not np.isfinite(det) or abs(det) < 1e-12:
-        return np.inf
-    m = m / np.cbrt(det)
-    return float(np.linalg.norm(m @ m.T - np.eye(3)))
-
-
-def focal_from_rotation(h: np.ndarray, width: int, height: int, *, lo: float = 0.2, hi: float = 5.0) -> float:
-    """Focal length (px) that makes the pure-rotation homography ``h`` (3, 3; pixels) a rotation.
-
-    Searched on a log grid between ``lo`` and ``hi`` × max(width, height), principal point at the centre,
-    then refined by golden-section search. Returns NaN when the best fit is not a rotation (defect > 0.05)
-    or lies on the search boundary.
-    """
-    c = np.array([width / 2.0, height / 2.0])
-    size = max(width, height)
-    grid = size * np.geomspace(lo, hi, 80)
-    costs = np.array([_rotation_defect(h, f, c) for f in grid])
-    i = int(np.argmin(costs))
-    if i in (0, len(grid) - 1) or not np.isfinite(costs[i]):
-        return float("nan")
-    a, b = grid[i - 1], grid[i + 1]
-    g = (np.sqrt(5) - 1) / 2
-    for _ in range(40):
-        x1, x2 = b - g * (b - a), a + g * (b - a)
-        if _rotation_defect(h, x1, c) < _rotation_defect(h, x2, c):
-            b = x2
-        else:
-            a = x1
-    f = (a + b) / 2
-    return float(f) if _rotation_defect(h, f, c) < 0.05 else float("nan")
-
-
 def cam_from_enu_heading(heading_deg: float) -> np.ndarray:
     """cam_from_world rotation (3, 3) of a level camera (OpenCV axes) looking ``heading_deg`` clockwise from north.
 
@@ -188,134 +150,6 @@ def cam_from_enu_heading(heading_deg: float) -> np.ndarray:
     y = np.array([0.0, 0.0, -1.0])
     x = np.cross(y, z)
     return np.stack([x, y, z])
-
-
-def nearest_rotation(m: np.ndarray) -> tuple[np.ndarray, float]:
-    """The rotation (3, 3) nearest to ``m`` (3, 3; any scale or sign) and how far ``m`` is from a scaled
-    rotation: the ratio of its largest to its smallest singular value (1 for a rotation)."""
-    u, sv, vt = np.linalg.svd(m)
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        r = -r
-    return r, float(sv[0] / sv[2]) if sv[2] > 0 else float("inf")
-
-
-def panorama_rotations(
-    edges: dict[tuple[str, str], tuple[np.ndarray, int]],
-    recorded: dict[str, np.ndarray],
-    *,
-    max_residual_deg: float = 3.0,
-    sweeps: int = 30,
-) -> tuple[dict[str, np.ndarray], dict]:
-    """cam_from_enu (3, 3) of the frames of one panorama, from the relative rotations of its sibling pairs.
-
-    ``edges``: (a, b) -> (b_from_a rotation (3, 3), weight: homography inliers); ``recorded``: frame ->
-    cam_from_enu of its recorded heading (level camera). The frames connected by edges are rotated relative
-    to each other by a maximum-weight spanning tree, then refined by weighted chordal averaging over every
-    edge (Gauss-Seidel sweeps, the tree's root fixed); while an edge disagrees with the result by more than
-    ``max_residual_deg``, the worst is dropped and the frames solved again. Each component with at least one
-    recorded frame is put into ENU as a whole (``_root_from_enu``: the vertical from the axis its frames turn
-    about, the yaw from the recorded headings); components without one are left out. Returns (rotations,
-    diagnostics).
-    """
-    edges = dict(edges)
-    dropped = 0
-    while True:
-        nodes = sorted({n for e in edges for n in e})
-        adj: dict[str, list[tuple[str, np.ndarray, int]]] = {n: [] for n in nodes}
-        for (a, b), (r_ba, w) in edges.items():
-            adj[a].append((b, r_ba, w))  # x_b = r_ba x_a
-            adj[b].append((a, r_ba.T, w))
-        rel: dict[str, np.ndarray] = {}  # cam_from_root within each component
-        component: dict[str, str] = {}
-        for start in sorted(nodes, key=lambda n: (-sum(w for _, _, w in adj[n]), n)):
-            if start in rel:
-                continue
-            rel[start], component[start] = np.eye(3), start
-            frontier = [(w, start, b, r) for b, r, w in adj[start]]
-            while frontier:  # Prim: the heaviest edge out of the tree next
-                frontier.sort(key=lambda e: (e[0], e[2]))
-                w, a, b, r = frontier.pop()
-                if b in rel:
-                    continue
-                rel[b], component[b] = r @ rel[a], start
-                frontier += [(w2, b, c, r2) for c, r2, w2 in adj[b] if c not in rel]
-            for _ in range(sweeps):
-                for n in sorted(m for m in rel if component[m] == start and m != start):
-                    acc = sum(w * (r.T @ rel[m]) for m, r, w in adj[n])  # n_from_m = (m_from_n)ᵀ
-                    rel[n] = nearest_rotation(acc)[0]
-        residual = {e: float(rotation_angle_deg(r_ba @ rel[e[0]], rel[e[1]])) for e, (r_ba, _) in edges.items()}
-        worst = max(residual, key=residual.get, default=None)
-        if worst is None or residual[worst] <= max_residual_deg:
-            break
-        del edges[worst]
-        dropped += 1
-    out: dict[str, np.ndarray] = {}
-    pitch: list[float] = []
-    for root in sorted(set(component.values())):
-        members = [n for n in rel if component[n] == root]
-        known = [n for n in members if n in recorded]
-        if not known:
-            continue
-        g = _root_from_enu(rel, members, known, recorded)
-        out.update({n: rel[n] @ g for n in members})
-        # elevation of the optical axis (camera z) above the horizon, in degrees
-        pitch += [float(np.degrees(np.arcsin(np.clip(out[n][2, 2], -1, 1)))) for n in members]
-    change = [float(rotation_angle_deg(out[n], recorded[n])) for n in out if n in recorded]
-    diag = {
-        "pairs": len(edges),
-        "pairs_dropped": dropped,
-        "pair_residual_deg_max": round(max(residual.values(), default=0.0), 3),
-        "frames": len(out),
-        "change_from_recorded_deg": [round(c, 2) for c in change],
-        "elevation_deg": [round(p, 2) for p in pitch],
-    }
-    return out, diag
-
-
-def _root_from_enu(
-    rel: dict[str, np.ndarray], members: list[str], known: list[str], recorded: dict[str, np.ndarray]
-) -> np.ndarray:
-    """The rotation ``g`` (root camera from ENU) that puts a panorama's frames ``rel`` (cam_from_root) into ENU.
-
-    Frames cut from one panorama at several headings turn about the world's vertical, so the axis of their
-    relative rotations is the vertical in the root camera (whatever pitch the frames were cut at): ``g`` maps
-    ENU up onto it, and its yaw is the least-squares fit to the recorded headings. With no such axis (all frames
-    at about one heading) it is the chordal mean of ``rel[n]ᵀ recorded[n]``.
-    """
-    axes = []
-    for n in members:
-        rv = Rotation.from_matrix(rel[n]).as_rotvec()  # cam_n_from_root: its axis in root-camera coordinates
-        angle = np.linalg.norm(rv)
-        if angle > np.radians(20):
-            axes.append(rv / angle * np.sin(angle / 2))
-    mean = nearest_rotation(sum(rel[n].T @ recorded[n] for n in known))[0]
-    if len(axes) < 2:
-        return mean
-    ref_up = mean @ np.array([0.0, 0.0, 1.0])  # ENU up in the root camera by the recorded headings (level)
-    up = sum(a if a @ ref_up >= 0 else -a for a in axes)
-    up /= np.linalg.norm(up)
-    # g0: any rotation with g0 @ e_up = up; then g = g0 @ R_z(psi), psi fitted to the recorded rotations
-    x = np.cross([0.0, 1.0, 0.0] if abs(up[1]) < 0.9 else [1.0, 0.0, 0.0], up)
-    x /= np.linalg.norm(x)
-    g0 = np.stack([x, np.cross(up, x), up], axis=1)  # columns: ENU x, y, z in root-camera coordinates
-    a = sum(recorded[n].T @ rel[n] @ g0 for n in known)
-    psi = np.arctan2(a[0, 1] - a[1, 0], a[0, 0] + a[1, 1])
-    c, s = np.cos(psi), np.sin(psi)
-    return g0 @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def yaw_from_rotation_homography(h: np.ndarray, focal_px: float, width: int, height: int) -> float:
-    """Heading change (degrees, clockwise seen from above) from image 1 to image 2 of a pure-rotation pair.
-
-    ``h`` (3, 3) maps image-1 pixels to image-2 pixels; ``K⁻¹ h K`` ∝ cam2_from_cam1, whose rotation about
-    the (level) camera's y axis is the heading change. NaN when the rotation is not close to a pure yaw.
-    """
-    k = np.array([[focal_px, 0, width / 2.0], [0, focal_px, height / 2.0], [0, 0, 1.0]])
-    r, _ = nearest_rotation(np.linalg.inv(k) @ h @ k)
-    yaw = np.degrees(np.arctan2(-r[0, 2], r[0, 0]))
-    tilt = np.degrees(np.arccos(np.clip(r[1, 1], -1, 1)))  # rotation away from the y (vertical) axis
-    return float(yaw) if tilt < 10 else float("nan")
 
 
 def write_pano_rigs(
