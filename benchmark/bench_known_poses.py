@@ -23,7 +23,7 @@ import pycolmap
 
 from histscene.build.rigs import heading_in_range, heading_of, heading_ranges
 from histscene.layout import SceneLayout, read_json, write_json
-from histscene.sources.local import _heading_range
+from histscene.sources.local import heading_range
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -34,7 +34,7 @@ def range_frames(scene_dir: Path, gps_csv: Path | None) -> list[dict]:
     ranges = heading_ranges(manifest)
     if not ranges and gps_csv is not None:  # a manifest ingested before the ranges were kept
         gps = pd.read_csv(gps_csv)
-        by_file = {str(r.image): _heading_range(str(r.heading_deg)) for r in gps.itertuples()}
+        by_file = {str(r.image): heading_range(str(r.heading_deg)) for r in gps.itertuples()}
         ranges = {p: tuple(by_file[Path(p).name.split("local-")[-1]]) for p in manifest["path"]
                   if by_file.get(Path(p).name.split("local-")[-1])}  # fmt: skip
     model = pycolmap.Reconstruction(str(layout.model_dir))

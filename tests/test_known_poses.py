@@ -166,10 +166,10 @@ def test_rotation_at_a_known_centre_from_two_point_ransac():
 
 def test_heading_ranges_are_read_from_the_gps_file_and_checked_with_wrap():
     from histscene.build.rigs import heading_in_range, heading_of, heading_ranges
-    from histscene.sources.local import _heading_range
+    from histscene.sources.local import heading_range
 
-    assert _heading_range("225:270") == [225.0, 270.0] and _heading_range("350:10") == [350.0, 10.0]
-    assert _heading_range("45") is None and _heading_range("a:b") is None and _heading_range(float("nan")) is None
+    assert heading_range("225:270") == [225.0, 270.0] and heading_range("350:10") == [350.0, 10.0]
+    assert heading_range("45") is None and heading_range("a:b") is None and heading_range(float("nan")) is None
     manifest = pd.DataFrame(
         {"path": ["a", "b"], "extra": ['{"pano_id": "P", "heading_range_deg": [350.0, 10.0]}', '{"pano_id": "P"}']}
     )

@@ -60,7 +60,7 @@ def list_images(folder: Path, role: str) -> list[Path]:
     return files
 
 
-def _heading_range(value) -> list[float] | None:
+def heading_range(value) -> list[float] | None:
     """``"225:270"`` -> [225.0, 270.0] (degrees clockwise from north, wrapping allowed); else None."""
     if not isinstance(value, str) or value.count(":") != 1:
         return None
@@ -90,7 +90,7 @@ def read_gps(path: Path) -> pd.DataFrame:
             raise ValueError(f"GPS file {path}: no {need!r} column (accepted names: {', '.join(_ALIASES[need])})")
     out["image"] = out["image"].astype(str).map(lambda s: Path(s).name)
     if "compass_deg" in out:  # "225:270": a frame cut somewhere in that heading range (no single heading)
-        out["heading_range"] = out["compass_deg"].map(_heading_range)
+        out["heading_range"] = out["compass_deg"].map(heading_range)
     for col in ("lat", "lon", "alt", "compass_deg"):
         if col in out:
             out[col] = pd.to_numeric(out[col], errors="coerce")
