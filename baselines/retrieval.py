@@ -11,11 +11,11 @@ import numpy as np
 
 from baselines.registry import BaselineOutput, query_ids
 from histscene.build.ingest import read_manifest
-from histscene.build.reconstruct import load_model
 from histscene.features.cache import encode_cached
 from histscene.features.registry import load_embedder
 from histscene.features.scene import scene_images
 from histscene.geometry import pose_from_rigid3d
+from histscene.io import load_model
 from histscene.layout import SceneLayout
 
 

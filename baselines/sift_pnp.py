@@ -15,10 +15,9 @@ from baselines.registry import BaselineOutput, query_ids
 from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
 from histscene.build.point_index import PointIndex
-from histscene.build.reconstruct import load_model
 from histscene.build.register import ground_height, register_image
 from histscene.config import load_config
-from histscene.io import read_grey
+from histscene.io import load_model, read_grey
 from histscene.layout import SceneLayout
 
 CAVEAT = (

@@ -19,9 +19,9 @@ import json
 from pathlib import Path
 
 import pandas as pd
-import pycolmap
 
 from histscene.build.rigs import heading_in_range, heading_of, heading_ranges
+from histscene.io import load_model
 from histscene.layout import SceneLayout, read_json, write_json
 from histscene.sources.local import heading_range
 
@@ -37,7 +37,7 @@ def range_frames(scene_dir: Path, gps_csv: Path | None) -> list[dict]:
         by_file = {str(r.image): heading_range(str(r.heading_deg)) for r in gps.itertuples()}
         ranges = {p: tuple(by_file[Path(p).name.split("local-")[-1]]) for p in manifest["path"]
                   if by_file.get(Path(p).name.split("local-")[-1])}  # fmt: skip
-    model = pycolmap.Reconstruction(str(layout.model_dir))
+    model = load_model(layout, frame="model")
     out = []
     for image in model.images.values():
         if image.has_pose and image.name in ranges:

@@ -26,6 +26,7 @@ import numpy as np
 
 from histscene.config import load_config
 from histscene.geometry import Pose, rotation_angle_deg
+from histscene.io import load_model
 from histscene.layout import SceneLayout, read_json, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -58,9 +59,8 @@ def pose_summary(record: dict) -> dict:
 
 def frame_poses(layout: SceneLayout) -> dict[str, Pose]:
     """cam_from_world of every posed contemporary frame of the ENU model, by file name."""
-    import pycolmap
 
-    recon = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    recon = load_model(layout)
     return {
         im.name.split("/")[-1]: Pose(
             np.asarray(im.cam_from_world().rotation.matrix()), np.asarray(im.cam_from_world().translation)
@@ -107,9 +107,8 @@ def across_builds(results: dict, frames: dict[str, dict[str, Pose]]) -> dict:
 
 def model_geometry(layout: SceneLayout) -> dict:
     """Ground (2nd percentile of point heights) and camera heights, and the frames' optical-axis elevation."""
-    import pycolmap
 
-    recon = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    recon = load_model(layout)
     z = np.array([p.xyz[2] for p in recon.points3D.values()])
     posed = [im for im in recon.images.values() if im.has_pose]
     centres = np.array([im.projection_center()[2] for im in posed])
@@ -171,7 +170,7 @@ def summarise(scene_dir: Path) -> dict:
         else {
             "prior_sigma_m": rc.prior_sigma_m,
             "prior_sigma_up_m": rc.prior_sigma_up_m,
-            "known_pose_refine_rotation": rc.known_pose_refine_rotation,
+            "known_pose_refine_rotation": rc.known_poses.refine_rotation,
         },
         "model": {
             "features": recon.get("features", "sift"),

@@ -39,6 +39,7 @@ from histscene.build.rigs import pano_groups
 from histscene.build.sift import extract_sift, preprocess
 from histscene.config import RegisterConfig, load_config
 from histscene.geometry import Pose, geodetic_to_enu
+from histscene.io import load_model
 from histscene.layout import SceneLayout, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -89,7 +90,7 @@ def left_out_panoramas(sift_dir: Path, learned_dir: Path | None) -> list[dict]:
     cfg = load_config(layout.config)
     manifest = read_manifest(layout, "contemporary")
     groups = pano_groups(manifest)
-    model = pycolmap.Reconstruction(str(layout.model_dir))
+    model = load_model(layout, frame="model")
     in_model = {im.name for im in model.images.values() if im.has_pose}
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
     xy = {
@@ -150,7 +151,7 @@ def model_angular_rmse(model: pycolmap.Reconstruction) -> dict:
 
 def archival_precision(learned_dir: Path, min_inliers: int = 30) -> dict:
     layout = SceneLayout(learned_dir)
-    model = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    model = load_model(layout)
     xyz = np.array([p.xyz for p in model.points3D.values()])
     rows = []
     for path in sorted(layout.registration_work.glob("*.json")):

@@ -67,13 +67,14 @@ def true_depth_fn(scene: str, layout: SceneLayout):
 
 def heldout_depth_error(layout: SceneLayout, cfg, depth_fn) -> dict:
     """Rendered vs true z-depth on the held-out views (pixels with opacity > 0.5 and a true surface), metres."""
-    from histscene.neural.data import load_scene, read_model
+    from histscene.io import load_model as load_sfm_model
+    from histscene.neural.data import load_scene
     from histscene.neural.render import load_model
     from histscene.neural.train import render_view
 
     data = load_scene(layout, cfg)
     model, _ = load_model(layout)
-    rec = read_model(layout)
+    rec = load_sfm_model(layout)
     by_name = {im.name: im for im in rec.images.values()}
     errs, rels, covered = [], [], []
     for v in data.test:

@@ -32,11 +32,10 @@ from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
 from histscene.build.point_index import PointIndex
 from histscene.build.propagation import propagate
-from histscene.build.reconstruct import load_model
 from histscene.build.register import ground_height, register_image
 from histscene.config import load_config
 from histscene.geometry import Pose
-from histscene.io import read_grey, read_rgb
+from histscene.io import load_model, read_grey, read_rgb
 from histscene.layout import SceneLayout, read_json, write_json
 
 RESULTS = Path(__file__).parent / "results"
@@ -95,7 +94,7 @@ def run_variant(name, cfg, manifest, layout, index, metric, ground_z, truth) -> 
         records[row.image_id] = rec
     reached = {i: "direct" if r.status == "registered" else None for i, r in records.items()}
     propagation_s = None
-    if cfg.propagate:
+    if cfg.propagation.enabled:
         t0 = time.perf_counter()
         before = {i: r.status for i, r in records.items()}
         propagate(keeps, records, index, cfg, metric=metric, ground_z=ground_z)

@@ -32,10 +32,11 @@ import numpy as np
 import pandas as pd
 
 from histscene.geometry import Pose, Sim3, look_at_cam_from_world, umeyama
+from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout, write_json
 from histscene.render.sparse import SparseRenderer, load_points
 from histscene.review.prescreen import PrescreenConfig, prescreen
-from histscene.review.validation import Query, ValidateConfig, check_image, read_rgb, validate_poses
+from histscene.review.validation import Query, ValidateConfig, check_image, validate_poses
 
 RESULTS = Path(__file__).parent / "results"
 ROT_DEG = [0.0, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0]  # rotation-only perturbations (centre unchanged)
@@ -103,9 +104,8 @@ def truth_from_model(layout: SceneLayout, truth: pd.DataFrame) -> tuple[Sim3, di
     The scene's own GPS alignment is off by metres (phone-grade GPS); perturbing true poses against points in
     that frame would test the alignment, not the diagnostics. Returns the Sim3 and its residuals (m).
     """
-    import pycolmap
 
-    rec = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    rec = load_model(layout)
     t = truth.set_index("image_id")
     model_c, true_c = [], []
     for img in rec.images.values():

@@ -15,11 +15,18 @@ import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 
 class ConfigError(ValueError):
     """A scene config that cannot be used; the message names the file and the key."""
+
+
+def check_choices(cls, values: dict, where: str) -> None:
+    """ConfigError naming ``where`` and the key when a mode string in ``values`` is not one of ``cls.CHOICES``."""
+    for key, choices in getattr(cls, "CHOICES", {}).items():
+        if key in values and values[key] not in choices:
+            raise ConfigError(f"{where}.{key} {values[key]!r} must be one of {', '.join(choices)}")
 
 
 @dataclass(kw_only=True)
@@ -45,64 +52,85 @@ class SourceConfig:
 
 
 @dataclass(kw_only=True)
+class KnownPosesConfig:
+    """``[build.reconstruct.known_poses]``: the known-pose mapper (GPS + heading poses refined; known_poses.py)."""
+
+    height_m: float = 2.5  # camera height above the origin, m (car / tripod)
+    initial_angle_deg: float = 8.0  # first triangulation's angular tolerance, degrees (GPS is metres off)
+    rounds: int = 8  # bundle adjustment + filter + retriangulate rounds (tolerance down to 2° / 4 px)
+    min_tri_angle_deg: float = 1.5  # points seen under a smaller triangulation angle are dropped, degrees
+    min_matches: int = 12  # verified inliers for a pair to count
+    pnp_min_inliers: int = 15  # PnP inliers for a frame without heading
+    pnp_max_offset_m: float = 3.0  # a PnP-registered frame must lie this close to its panorama's centre, m
+    centre_rotation: bool = True  # a heading-less frame at its panorama's known centre: solve its rotation only
+    heading_margin_deg: float = 10.0  # a frame with a heading range must face within it ± this, degrees
+    min_frame_points: int = 15  # observations a rig frame needs to keep its pose
+    refine_focal: bool = False  # refine the focal length (False: fixed at the panorama self-calibration)
+    refine_rotation: bool = True  # refine rig rotations (False: held where the rigs start them)
+    gps_prior: bool = True  # GPS position priors (build.reconstruct.prior_sigma_m, _up_m) fix the BA gauge
+    guided_matching: bool = True  # re-match posed pairs along their epipolar lines, then map again
+    guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px
+    guided_ratio: float = 0.8  # guided matching: best vs second-best candidate on the band (Lowe ratio)
+    guided_max_distance: float = 0.7  # guided matching: cap on the unit-descriptor L2 distance (SIFT)
+
+
+@dataclass(kw_only=True)
+class ReconstructLearnedConfig:
+    """``[build.reconstruct.learned]``: learned contemporary matching (``features = "aliked-lightglue"``); the
+    features themselves are set in ``[build.register.learned]``."""
+
+    pair_max_distance_m: float = 40.0  # frames of panoramas this close (GPS, m) whose views overlap are paired
+    min_pair_inliers: int = 15  # a pair is kept with this many fundamental-matrix inliers
+
+
+PAIRINGS = ("auto", "exhaustive", "spatial", "sequential", "pano")  # build.reconstruct.pairing
+MAPPERS = ("auto", "incremental", "known_poses")  # build.reconstruct.mapper
+MAPPER_PRESETS = ("auto", "default", "rig")  # build.reconstruct.mapper_preset
+RECONSTRUCT_FEATURES = ("sift", "aliked-lightglue")  # build.reconstruct.features
+
+
+@dataclass(kw_only=True)
 class ReconstructConfig:
-    max_image_size: int = 1024  # px, long side for SIFT extraction (COLMAP's default is 3200; 1024 is ample)
+    max_image_size: int = 1024  # long side for SIFT extraction, px
     max_num_features: int = 4096  # SIFT features per image
     pairing: str = "auto"  # auto | exhaustive | spatial | sequential | pano (stitch-aware, histscene/build/rigs.py)
-    pano_neighbours: int = 6  # pano pairing: nearest other panoramas whose frames are all paired (REGISTRATION.md)
+    pano_neighbours: int = 6  # pano pairing: nearest other panoramas whose frames are all paired
     match_max_ratio: float = 0.8  # SIFT ratio test of contemporary matching (COLMAP's default)
-    pano_match_max_ratio: float = 0.8  # ... with pano pairing (0.9: 10x the points, but a collapsed model)
+    pano_match_max_ratio: float = 0.8  # SIFT ratio test with pano pairing
     focal_from_panoramas: bool = True  # pano pairing: focal prior from pure-rotation homographies in a panorama
     pano_rigs: bool = True  # pano pairing: each panorama a camera rig (one centre; frame rotations as below)
-    estimate_missing_headings: bool = False  # rigs: headings of frames without one from homographies (hurt here)
-    # rigs: a frame without a numeric heading joins its panorama's rig at the rotation of its homography to the
-    # sibling it shares the most verified matches with (no level-camera assumption); the images are then trusted
-    # over a recorded heading range. Takes precedence over estimate_missing_headings. montbenon-dev, learned:
-    # 170 -> 193/210 frames in the model, 2 -> 6/39 archival photos registered (REGISTRATION.md)
+    estimate_missing_headings: bool = False  # rigs: headings of frames without one, from homographies
     rotations_from_best_sibling: bool = True  # rigs: heading-less frames placed by their best sibling's homography
-    # rigs: every frame's rotation in its panorama from the homographies of all its sibling pairs (rotation
-    # averaging; the vertical from the axis the frames turn about, the yaw fitted to the recorded headings).
-    # Supersedes the option above. montbenon-dev: every frame was cut 20° above the horizon (REGISTRATION.md)
-    rotations_from_homographies: bool = True  # rigs: frame rotations from sibling homographies, not headings
+    rotations_from_homographies: bool = True  # rigs: every frame's rotation from all its sibling homographies
     sibling_min_inliers: int = 100  # homography inliers (3 px) a sibling pair needs for the two options above
     mapper_preset: str = "auto"  # auto | default | rig (reconstruct.MAPPER_PRESETS; auto: rig when rigs are used)
-    pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position); see REGISTRATION.md
-    prior_sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior (street-level GPS, metres)
-    prior_sigma_up_m: float = 10.0  # one-sigma vertical error: no altitude in most sources, height is assumed
-    prior_height_m: float = 2.5  # assumed camera height above the origin for priors (car-mounted ~2.5 m)
-    exhaustive_max_images: int = 40  # 'auto' goes exhaustive up to this many images (n²/2 pairs; see benchmark/)
+    pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position)
+    prior_sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior, m
+    prior_sigma_up_m: float = 10.0  # one-sigma vertical error of a position prior, m (height is assumed)
+    prior_height_m: float = 2.5  # assumed camera height above the origin for priors, m
+    exhaustive_max_images: int = 40  # 'auto' pairs exhaustively up to this many images (n²/2 pairs)
     spatial_neighbours: int = 20  # GPS neighbours per image for spatial pairing
-    spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart
-    num_threads: int = -1  # SIFT extraction and matching (-1: all cores); the same results with any number
-    map_threads: int = 1  # mapping + bundle adjustment; more is faster on big scenes, but then runs differ slightly
-    seed: int = 0  # COLMAP random seed (mapping, and the matches' geometric verification): runs repeat exactly
-    camera_model: str = "SIMPLE_RADIAL"  # per-image camera model for contemporary images
-    mapper: str = "auto"  # auto | incremental | known_poses (GPS + heading poses refined; auto: pano ids + headings)
+    spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart, m
+    num_threads: int = -1  # SIFT extraction and matching threads (-1: all cores); results do not depend on it
+    map_threads: int = 1  # mapping + bundle adjustment threads; more is faster, but runs then differ slightly
+    seed: int = 0  # COLMAP random seed (mapping, and the matches' geometric verification)
+    camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model of the contemporary images (one per image)
+    mapper: str = "auto"  # auto | incremental | known_poses (auto: known_poses with pano ids + headings)
     reuse_matches: bool = False  # keep a matched sfm/database.db of the same images (skip extraction/matching)
-    known_pose_height_m: float = 2.5  # known poses: camera height above the origin (car / tripod ~2.5 m)
-    known_pose_initial_angle_deg: float = 8.0  # first triangulation's angular tolerance (GPS is metres off)
-    known_pose_rounds: int = 8  # BA + filter + retriangulate rounds, tolerance down to 2° / 4 px (4: 156 frames)
-    known_pose_min_tri_angle_deg: float = 1.5  # known poses: points seen under a smaller angle are dropped
-    known_pose_min_matches: int = 12  # known poses: verified inliers for a pair to count (rig preset's value)
-    known_pose_pnp_min_inliers: int = 15  # known poses: PnP inliers for a frame without heading (rig preset)
-    known_pose_pnp_max_offset_m: float = 3.0  # a PnP-registered frame must lie this close to its panorama
-    known_pose_centre_rotation: bool = True  # known poses: a heading-less frame at its panorama's centre: rotation only
-    known_pose_heading_margin_deg: float = 10.0  # known poses: a frame with a heading range must face within it ± this
-    known_pose_min_frame_points: int = 15  # known poses: a rig frame needs this many observations to stay
-    known_pose_refine_focal: bool = False  # known poses: focal fixed at the panorama self-calibration
-    # known poses: False holds every rig frame's rotation where the rigs start it (sibling homographies, else its
-    # heading as a level camera) and refines positions only; on montbenon-dev with level headings that
-    # registered 0 archival photos against 5 (REGISTRATION.md)
-    known_pose_refine_rotation: bool = True  # known poses: False holds rig rotations at their start (worse here)
-    known_pose_gps_prior: bool = True  # known poses: GPS position priors (prior_sigma_m, _up_m) fix the BA gauge
-    known_pose_guided_matching: bool = True  # known poses: re-match posed pairs along epipolar lines, map again
-    known_pose_guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px
-    known_pose_guided_ratio: float = 0.8  # guided matching: best vs second-best candidate on the band (Lowe)
-    known_pose_guided_max_distance: float = 0.7  # guided matching: cap on unit-descriptor L2 distance (SIFT)
-    # learned features (ALIKED + LightGlue, the build.register.learned_* settings) for the known-pose model
-    features: str = "sift"  # sift | aliked-lightglue (known-pose mapping only; REGISTRATION.md §1.2)
-    learned_pair_max_distance_m: float = 40.0  # learned matching: frames of panoramas this close whose views overlap
-    learned_min_pair_inliers: int = 15  # learned matching: a pair is kept with this many fundamental-matrix inliers
+    features: str = "sift"  # sift | aliked-lightglue (known-pose mapping only)
+    known_poses: KnownPosesConfig = field(default_factory=KnownPosesConfig)
+    learned: ReconstructLearnedConfig = field(default_factory=ReconstructLearnedConfig)
+
+    CHOICES: ClassVar[dict] = {
+        "pairing": PAIRINGS, "mapper": MAPPERS, "mapper_preset": MAPPER_PRESETS, "features": RECONSTRUCT_FEATURES,
+    }  # fmt: skip
+    RENAMED: ClassVar[dict] = {
+        **{f"known_pose_{f}": f"known_poses.{f}" for f in KnownPosesConfig.__dataclass_fields__},
+        **{f"learned_{f}": f"learned.{f}" for f in ReconstructLearnedConfig.__dataclass_fields__},
+    }
+
+    def __post_init__(self) -> None:
+        check_choices(type(self), vars(self), "build.reconstruct")
 
 
 @dataclass(kw_only=True)
@@ -115,55 +143,115 @@ class AlignConfig:
 
 
 @dataclass(kw_only=True)
+class LearnedConfig:
+    """``[build.register.learned]``: ALIKED + LightGlue features (``features`` with ``aliked-lightglue``)."""
+
+    weights_dir: str = ""  # folder of the two checkpoints; empty: $HISTSCENE_LIGHTGLUE_WEIGHTS, else torch hub
+    device: str = "auto"  # auto (CUDA when available) | cpu | cuda
+    max_keypoints: int = 2048  # ALIKED keypoints per image
+    max_side: int = 1024  # long side images are downscaled to for ALIKED, px
+    top_k: int = 10  # contemporary frames matched by LightGlue per photo (most mutual nearest neighbours)
+    min_pair_inliers: int = 25  # a frame counts with this many fundamental-matrix inliers
+    min_angle_deg: float = 1.5  # triangulation: smallest angle between the two widest rays, degrees
+    covisible_after: int = 3  # triangulation: after this many verified frames (or the retrieved ones) ...
+    covisible_frames: int = 3  # ... also match each one's best covisible model frames at other positions
+    max_rmse_px: float = 4.0  # acceptance rule's RMSE bound with learned features, px (replaces acceptance's)
+
+    CHOICES: ClassVar[dict] = {"device": ("auto", "cpu", "cuda")}
+
+    def __post_init__(self) -> None:
+        check_choices(type(self), vars(self), "build.register.learned")
+
+
+@dataclass(kw_only=True)
+class GuidedConfig:
+    """``[build.register.guided]``: guided matching around a PnP pose (projected model points)."""
+
+    rounds: int = 2  # rounds of guided matching (0: off); a round stays only if it adds PnP inliers
+    radius_px: float = 4.0  # search radius around each projected model point, px
+    ratio: float = 0.9  # best vs second-best candidate point (Lowe ratio)
+    max_distance: float = 200.0  # descriptor L2 cap (uint8 RootSIFT, norm 512)
+    min_inliers: int = 12  # guided matching starts from a PnP pose with at least this many inliers
+
+
+@dataclass(kw_only=True)
+class PropagationConfig:
+    """``[build.register.propagation]``: joint registration through registered historic photos."""
+
+    enabled: bool = False  # register photos left over through registered historic photos
+    rounds: int = 2  # a photo registered through others can anchor more in the next round
+    anchor_max_centre_std_m: float = 0.5  # an anchor's camera-centre standard deviation at most, m
+    anchor_max_rotation_std_deg: float = 0.5  # an anchor's rotation standard deviation at most, degrees
+    min_direct_inliers: int = 12  # own direct 2-D/3-D matches that must agree with a propagated pose
+
+
+@dataclass(kw_only=True)
+class AcceptanceConfig:
+    """``[build.register.acceptance]``: the rule a PnP pose must pass to count as registered."""
+
+    min_inliers: int = 30  # PnP inliers among the direct correspondences, at least
+    min_inlier_ratio: float = 0.2  # inliers / direct 2-D/3-D correspondences, at least
+    max_rmse_px: float = 3.0  # inliers' reprojection RMSE, px of the image the features were detected in
+    min_focal_ratio: float = 0.3  # focal length / long image side, at least
+    max_focal_ratio: float = 10.0  # focal length / long image side, at most
+    max_centre_std_m: float = 1.0  # camera-centre standard deviation from the refinement, m (metric scenes)
+    max_rotation_std_deg: float = 1.0  # rotation standard deviation from the refinement, degrees
+    min_depth_spread: float = 0.05  # (p90 - p10) / median inlier depth, at least (below: focal ~ distance)
+    max_height_m: float = 120.0  # camera height above the scene's ground (ENU z), m, at most (metric scenes)
+    min_height_m: float = -5.0  # camera height above the scene's ground, m, at least (metric scenes)
+    max_elevation_deg: float = 60.0  # optical axis above the horizon, degrees, at most (metric scenes)
+
+
+PREPROCESS_MODES = ("none", "clahe", "gamma", "gamma+clahe")  # build.register.preprocess
+MATCHING_MODES = ("global", "retrieval")  # build.register.matching
+REGISTER_FEATURES = ("sift", "aliked-lightglue", "sift+aliked-lightglue")  # build.register.features
+
+
+@dataclass(kw_only=True)
 class RegisterConfig:
     preprocess: str = "clahe"  # none | clahe | gamma | gamma+clahe: tone normalisation for grey, faded scans
-    matching: str = "global"  # global (one index of all observations) | retrieval (top-k frames; REGISTRATION.md)
+    matching: str = "global"  # global (one index of all observations) | retrieval (top-k frames, pairwise)
     retrieval_top_k: int = 12  # retrieval: contemporary frames matched pairwise per historic photo
-    verify_max_error_px: float = 4.0  # retrieval: fundamental-matrix RANSAC threshold per pair, px
+    verify_max_error_px: float = 4.0  # fundamental-matrix RANSAC threshold per pair, px
     min_pair_inliers: int = 20  # retrieval/propagation: a pair counts only with this many verified matches
-    min_pair_inlier_ratio: float = 0.35  # ... and this share of its ratio-test matches (random: ~0.2 on real data)
-    propagate: bool = False  # joint registration through registered historic photos (off: 1 false accept on demo)
-    propagation_rounds: int = 2  # a photo registered through others can anchor more in the next round
-    anchor_max_centre_std_m: float = 0.5  # propagation: anchors need a pose twice as certain as the acceptance rule
-    anchor_max_rotation_std_deg: float = 0.5  # (an imprecise pose's 8 px PnP inliers include wrong tracks)
-    min_direct_inliers_propagated: int = 12  # anchoring validated: own direct matches agreeing with the pose
-    border_frac: float = 0.0  # drop features this close to the edges (× size): mounts, captions (REGISTRATION.md)
-    upright: bool = False  # SIFT without orientation (archival views are upright; contemporary SIFT is not)
+    min_pair_inlier_ratio: float = 0.35  # ... and this share of its ratio-test matches
+    border_frac: float = 0.0  # drop features this close to the edges (× image size): mounts, captions
+    upright: bool = False  # SIFT without orientation for the historic photos
     domain_size_pooling: bool = False  # DSP-SIFT descriptors for the historic photos
     estimate_affine_shape: bool = False  # affine-adapted SIFT for the historic photos
     clahe_clip: float = 3.0  # CLAHE clip limit (OpenCV units)
-    max_image_size: int = 1600  # px: historic photos get more resolution than contemporary ones
-    max_num_features: int = 8192  # historic photos get more features
-    ratio_test: float = 0.85  # Lowe ratio; relaxed, then strict geometric verification
+    max_image_size: int = 1600  # long side for the historic photos' SIFT, px
+    max_num_features: int = 8192  # SIFT features per historic photo
+    ratio_test: float = 0.85  # Lowe ratio of the historic photos' matches (then geometric verification)
     max_error_px: float = 8.0  # PnP-RANSAC inlier threshold, px (at full resolution)
-    guided_rounds: int = 2  # guided matching around the PnP pose (0: off); a round stays only if it adds inliers
-    guided_radius_px: float = 4.0  # guided matching: search radius around each projected model point, px
-    guided_ratio: float = 0.9  # guided matching: best vs second-best candidate point (few candidates per feature)
-    guided_max_distance: float = 200.0  # guided matching: descriptor L2 cap (uint8 RootSIFT, norm 512; REGISTRATION.md)
-    guided_min_inliers: int = 12  # guided matching starts from a PnP pose with at least this many inliers
-    min_inliers: int = 30  # acceptance rule: absolute minimum of PnP inliers
-    min_inlier_ratio: float = 0.2  # acceptance rule: inliers / 2D-3D correspondences
-    max_rmse_px: float = 3.0  # acceptance rule: inliers' reprojection RMSE, px of the image the features came from
-    refine_principal_point: bool = True  # archival prints are cropped: refine f, cx, cy with the pose (refine.py)
+    refine_principal_point: bool = True  # refine f, cx, cy with the pose (archival prints are cropped; refine.py)
     pp_prior_frac: float = 0.05  # one-sigma prior of the principal point around the centre, × image size
-    max_centre_std_m: float = 1.0  # acceptance rule: camera-centre standard deviation from the refinement (metric)
-    max_rotation_std_deg: float = 1.0  # acceptance rule: rotation standard deviation from the refinement
-    min_depth_spread: float = 0.05  # acceptance rule: (p90 - p10) / median inlier depth; below: focal ~ distance
-    max_height_m: float = 120.0  # acceptance rule: camera height above the scene's ground (ENU z)
-    min_height_m: float = -5.0  # acceptance rule: not below ground
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
-    feature_workers: int = 2  # processes extracting historic SIFT ahead of matching (1: none; SIFT holds the GIL)
-    features: str = "sift"  # sift | aliked-lightglue | sift+aliked-lightglue (learned where SIFT fails; §2.1)
-    learned_weights_dir: str = ""  # folder of the two checkpoints; empty: $HISTSCENE_LIGHTGLUE_WEIGHTS, else torch hub
-    learned_device: str = "auto"  # auto (CUDA when available) | cpu | cuda
-    learned_max_keypoints: int = 2048  # ALIKED keypoints per image
-    learned_max_side: int = 1024  # px: images downscaled to this long side for ALIKED
-    learned_top_k: int = 10  # contemporary frames matched by LightGlue per photo (most mutual nearest neighbours)
-    learned_min_pair_inliers: int = 25  # a frame counts with this many fundamental-matrix inliers
-    learned_min_angle_deg: float = 1.5  # triangulation: smallest angle between the two widest rays
-    learned_covisible_after: int = 3  # triangulation: after this many verified frames (or the retrieved ones) ...
-    learned_covisible_frames: int = 3  # ... also match each one's best covisible model frames at other positions
-    learned_max_rmse_px: float = 4.0  # acceptance rule with learned features (keypoints + triangulated points)
+    feature_workers: int = 2  # processes extracting historic SIFT ahead of matching (1: none)
+    features: str = "sift"  # sift | aliked-lightglue | sift+aliked-lightglue (learned where SIFT fails)
+    guided: GuidedConfig = field(default_factory=GuidedConfig)
+    propagation: PropagationConfig = field(default_factory=PropagationConfig)
+    acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+    learned: LearnedConfig = field(default_factory=LearnedConfig)
+
+    CHOICES: ClassVar[dict] = {
+        "preprocess": PREPROCESS_MODES,
+        "matching": MATCHING_MODES,
+        "features": REGISTER_FEATURES,
+    }
+    RENAMED: ClassVar[dict] = {
+        **{f"learned_{f}": f"learned.{f}" for f in LearnedConfig.__dataclass_fields__},
+        **{f"guided_{f}": f"guided.{f}" for f in GuidedConfig.__dataclass_fields__},
+        "propagate": "propagation.enabled",
+        "propagation_rounds": "propagation.rounds",
+        "anchor_max_centre_std_m": "propagation.anchor_max_centre_std_m",
+        "anchor_max_rotation_std_deg": "propagation.anchor_max_rotation_std_deg",
+        "min_direct_inliers_propagated": "propagation.min_direct_inliers",
+        **{f: f"acceptance.{f}" for f in AcceptanceConfig.__dataclass_fields__},
+    }
+
+    def __post_init__(self) -> None:
+        check_choices(type(self), vars(self), "build.register")
 
 
 @dataclass(kw_only=True)
@@ -180,6 +268,57 @@ class NeuralConfig:
     preset: str = "cpu"  # tiny | cpu | full (see histscene.neural)
 
 
+@dataclass(kw_only=True)
+class DiagnosticsConfig:
+    """``[build.validate.diagnostics]``: how a photo is compared with the render at its pose."""
+
+    work_long_side: int = 480  # px: images are compared at this size (speed; Table 3 needs structure, not detail)
+    blur_sigma_px: float = 1.0  # Gaussian pre-smoothing for gradients (px at work size): sparse renders are noisy
+    canny_sigma: float = 2.0  # skimage Canny sigma (px at work size)
+    canny_low_quantile: float = 0.80  # quantile thresholds: contrast-independent (historic scans vary a lot)
+    canny_high_quantile: float = 0.90
+    edge_tolerance_frac: float = 0.005  # edge match tolerance as a fraction of the image diagonal (3 px at 480x360)
+    edge_tolerance_min_px: float = 1.5  # never stricter than this (px)
+    min_coverage: float = 0.02  # share of the image the render must cover, else the image scores are NaN
+    render_smooth_sigma_px: float = 2.0  # blur of the render grey, px at work size: hides splat boundaries
+
+
+@dataclass(kw_only=True)
+class PrescreenConfig:
+    """``[build.validate.prescreen]``: the automatic accept / reject proposals (a person's decision wins)."""
+
+    min_points_in_view: int = 30  # fewer sparse points than this cannot support a pose check
+    min_render_coverage: float = 0.05  # share of the image the render must cover to compare anything
+    min_edge_f1: float = 0.275  # edge F1 of photo vs render, at least (fitted: docs/VALIDATION.md)
+    min_grad_ncc: float = 0.05  # gradient NCC of photo vs render, at least (fitted: docs/VALIDATION.md)
+    max_reproj_error_px: float = 4.0  # when tracks exist: mean error of observed points (PnP gate is 8 px)
+
+
+VALIDATION_TABLE_VERSION = 1  # bump when the diagnostics change meaning, so old rows are recomputed
+
+
+@dataclass(kw_only=True)
+class ValidateConfig:
+    """``[build.validate]``: pose validation (histscene.review.validation; docs/VALIDATION.md)."""
+
+    renderer: str = "auto"  # auto (neural when a TensoRF is trained, else sparse) | sparse | neural
+    modern_sample: int = 20  # contemporary images scored as Table 3's "Modern" column (paper: a sample)
+    seed: int = 0  # seeds the contemporary sample
+    overlay_long_side: int = 960  # px of the reprojected-points overlay
+    diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)
+    prescreen: PrescreenConfig = field(default_factory=PrescreenConfig)
+
+    def digest(self) -> str:
+        """What a validation row depends on: the diagnostics settings and the table version."""
+        d = dataclasses.asdict(self)
+        # thresholds change only the proposals; the sample and the renderer choice do not change a row's
+        # meaning (the renderer that ran is part of each row's key)
+        for k in ("prescreen", "modern_sample", "seed", "renderer"):
+            d.pop(k)
+        d["version"] = VALIDATION_TABLE_VERSION
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
 # the stages `histscene build` runs by default (histscene.build.pipeline.STAGES has them all)
 DEFAULT_STAGES = ("ingest", "reconstruct", "align", "register", "filter", "validate", "split", "audit")
 
@@ -192,6 +331,7 @@ class BuildConfig:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     neural: NeuralConfig = field(default_factory=NeuralConfig)
+    validate: ValidateConfig = field(default_factory=ValidateConfig)
 
 
 @dataclass(kw_only=True)
@@ -263,9 +403,20 @@ def from_dict(cls, data: dict, where: str = "config"):
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
+    renamed = getattr(cls, "RENAMED", {})
+    moved = sorted(k for k in unknown if k in renamed)
+    if moved:
+        file, sep, path = where.partition(".build.")
+        path = f"build.{path}" if sep else where
+        table, _, key = renamed[moved[0]].rpartition(".")
+        also = f" (also moved: {', '.join(moved[1:])})" if len(moved) > 1 else ""
+        raise ConfigError(
+            f"{file}: {path}.{moved[0]} has moved to {path}.{renamed[moved[0]]}: set {key} in [{path}.{table}]{also}"
+        )
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(fields)}")
     kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    check_choices(cls, kwargs, where)
     missing = [
         n
         for n, f in fields.items()

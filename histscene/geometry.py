@@ -9,9 +9,11 @@ Conventions (see docs/CONTRACTS.md):
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 # WGS84 ellipsoid
 _WGS84_A = 6378137.0
@@ -23,42 +25,15 @@ _WGS84_E2 = _WGS84_F * (2.0 - _WGS84_F)
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion(s) (w, x, y, z), shape (..., 4), to rotation matrices (..., 3, 3)."""
+    """Quaternion(s) (w, x, y, z), shape (..., 4), normalised, to rotation matrices (..., 3, 3) (scipy)."""
     q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    r = np.empty(q.shape[:-1] + (3, 3))
-    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    r[..., 0, 1] = 2 * (x * y - z * w)
-    r[..., 0, 2] = 2 * (x * z + y * w)
-    r[..., 1, 0] = 2 * (x * y + z * w)
-    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    r[..., 1, 2] = 2 * (y * z - x * w)
-    r[..., 2, 0] = 2 * (x * z - y * w)
-    r[..., 2, 1] = 2 * (y * z + x * w)
-    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
+    flat = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
+    return flat.reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) to a unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
-    r = np.asarray(r, dtype=np.float64)
-    tr = np.trace(r)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-    elif r[1, 1] > r[2, 2]:
-        s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-    else:
-        s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    """Rotation matrix (3, 3) to a unit quaternion (w, x, y, z) with w >= 0 (scipy)."""
+    return Rotation.from_matrix(np.asarray(r, dtype=np.float64)).as_quat(canonical=True, scalar_first=True)
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
@@ -190,21 +165,26 @@ class Sim3:
         return cls(float(d["scale"]), np.array(d["rotation"], float), np.array(d["translation"], float))
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim3:
-    """Least-squares similarity dst ≈ s R src + t (Umeyama 1991). src, dst: (N, 3), N >= 3."""
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True, centred: bool = True) -> Sim3:
+    """Least-squares similarity dst ≈ s R src + t (Umeyama 1991). src, dst: (N, 3), N >= 3.
+
+    ``centred=False`` (with ``with_scale=False``): the rotation alone that best aligns direction vectors,
+    dst ≈ R src (Kabsch / Wahba's problem, no translation; N >= 2 non-parallel vectors).
+    """
     src = np.asarray(src, float)
     dst = np.asarray(dst, float)
-    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise ValueError(f"umeyama needs two (N, 3) arrays with N >= 3, got {src.shape} and {dst.shape}")
-    mu_s, mu_d = src.mean(0), dst.mean(0)
+    need = 3 if centred or with_scale else 2
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < need:
+        raise ValueError(f"umeyama needs two (N, 3) arrays with N >= {need}, got {src.shape} and {dst.shape}")
+    mu_s, mu_d = (src.mean(0), dst.mean(0)) if centred else (np.zeros(3), np.zeros(3))
     xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
+    cov = xd.T @ xs / len(src) if centred else xd.T @ xs
     u, d, vt = np.linalg.svd(cov)
     s_fix = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
         s_fix[2, 2] = -1
     r = u @ s_fix @ vt
-    var_s = (xs**2).sum() / len(src)
+    var_s = (xs**2).sum() / len(src) if centred else (xs**2).sum()
     scale = float(np.trace(np.diag(d) @ s_fix) / var_s) if with_scale and var_s > 0 else 1.0
     t = mu_d - scale * r @ mu_s
     return Sim3(scale, r, t)
@@ -337,16 +317,10 @@ def up_from_cameras(world_from_cam_rotations: np.ndarray) -> tuple[np.ndarray, f
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation taking unit vector a onto unit vector b (handles the antipodal case)."""
+    """Smallest rotation (3, 3) taking the direction of vector a onto that of vector b (scipy's
+    ``Rotation.align_vectors``; the antipodal case turns 180° about an axis perpendicular to a)."""
     a = np.asarray(a, float) / np.linalg.norm(a)
     b = np.asarray(b, float) / np.linalg.norm(b)
-    v = np.cross(a, b)
-    c = float(np.dot(a, b))
-    if c < -1 + 1e-12:
-        axis = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(axis) < 1e-6:
-            axis = np.cross(a, [0.0, 1.0, 0.0])
-        axis /= np.linalg.norm(axis)
-        return 2 * np.outer(axis, axis) - np.eye(3)
-    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + vx + vx @ vx / (1 + c)
+    with warnings.catch_warnings():  # one vector pair: scipy warns that the rotation about it is not determined
+        warnings.simplefilter("ignore", UserWarning)
+        return Rotation.align_vectors(b[None], a[None])[0].as_matrix()

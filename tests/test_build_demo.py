@@ -13,7 +13,7 @@ from baselines.registry import BASELINES, run_baseline
 from histscene.build import register as register_stage
 from histscene.build.pipeline import STAGES, build
 from histscene.build.run import build_scene
-from histscene.config import get_scene_config
+from histscene.config import LearnedConfig, get_scene_config
 from histscene.evaluation import evaluate
 from histscene.layout import SceneLayout
 
@@ -197,8 +197,8 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
     shutil.copytree(tiny.dir, layout.dir)
     cfg = get_scene_config("demo-tiny")
     cfg.build.register = dataclasses.replace(
-        cfg.build.register, features="aliked-lightglue", learned_weights_dir=str(weights), learned_max_keypoints=256,
-        learned_max_side=320, learned_top_k=3, learned_device="cpu",
+        cfg.build.register, features="aliked-lightglue",
+        learned=LearnedConfig(weights_dir=str(weights), max_keypoints=256, max_side=320, top_k=3, device="cpu"),
     )  # fmt: skip
     summary = register_stage.run(scene=cfg, layout=layout, overwrite=True)
     assert summary["features"] == "aliked-lightglue" and summary["historic"] == 8
@@ -208,8 +208,8 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
     for row in table.itertuples():
         assert json.loads(row.provenance)["method"].startswith("ALIKED + LightGlue")
         if row.status == "registered":  # whatever arbitrary matches gave, the rule held
-            assert row.num_inliers >= cfg.build.register.min_inliers
-            assert row.reproj_rmse_px <= cfg.build.register.learned_max_rmse_px
+            assert row.num_inliers >= cfg.build.register.acceptance.min_inliers
+            assert row.reproj_rmse_px <= cfg.build.register.learned.max_rmse_px
     # a model whose tracks are learned features of other settings, or SIFT registration on such a model: refused
     report = json.loads(layout.reconstruct_report.read_text())
     report.update(features="aliked-lightglue", learned_matching={"features_tag": "aliked-n16/4096/1600"})

@@ -56,3 +56,69 @@ def test_bad_name_and_missing_origin():
 def test_unknown_scene_lists_builtins():
     with pytest.raises(ConfigError, match="demo"):
         get_scene_config("no-such-scene")
+
+
+@pytest.mark.parametrize(
+    ("section", "old", "new"),
+    [
+        (
+            "reconstruct",
+            "known_pose_rounds",
+            r"build\.reconstruct\.known_poses\.rounds.*\[build\.reconstruct\.known_poses\]",
+        ),
+        ("reconstruct", "learned_min_pair_inliers", r"build\.reconstruct\.learned\.min_pair_inliers"),
+        ("register", "learned_top_k", r"build\.register\.learned\.top_k.*\[build\.register\.learned\]"),
+        ("register", "guided_rounds", r"build\.register\.guided\.rounds"),
+        ("register", "propagate", r"build\.register\.propagation\.enabled"),
+        ("register", "min_inliers", r"build\.register\.acceptance\.min_inliers"),
+    ],
+)
+def test_a_flat_key_of_the_old_layout_names_its_new_table_and_key(section, old, new):
+    d = base()
+    d["build"] = {section: {old: 3}}
+    with pytest.raises(ConfigError, match=rf"^scene\.toml: build\.{section}\.{old} has moved to {new}"):
+        parse_scene_config(d, "scene.toml")
+
+
+@pytest.mark.parametrize(
+    ("section", "key"),
+    [("reconstruct", "pairing"), ("reconstruct", "mapper"), ("reconstruct", "mapper_preset"),
+     ("reconstruct", "features"), ("register", "features"), ("register", "preprocess"), ("register", "matching")],
+)  # fmt: skip
+def test_every_mode_string_is_checked_when_the_config_loads(section, key):
+    d = base()
+    d["build"] = {section: {key: "bogus"}}
+    with pytest.raises(ConfigError, match=rf"scene\.toml\.build\.{section}\.{key} 'bogus' must be one of"):
+        parse_scene_config(d, "scene.toml")
+    d["build"] = {"register": {"learned": {"device": "gpu"}}}
+    with pytest.raises(ConfigError, match=r"build\.register\.learned\.device 'gpu' must be one of auto, cpu, cuda"):
+        parse_scene_config(d, "scene.toml")
+
+
+def test_the_choices_a_config_accepts_are_the_ones_the_build_knows():
+    from histscene import config as C
+    from histscene.build import pairing, reconstruct, register, sift
+
+    assert set(C.PAIRINGS) == {"auto", *pairing.PAIRINGS}
+    assert set(C.MAPPERS) == {"auto", *reconstruct.MAPPERS}
+    assert set(C.MAPPER_PRESETS) == {"auto", *reconstruct.MAPPER_PRESETS}
+    assert set(C.PREPROCESS_MODES) == set(sift.PREPROCESS)
+    assert set(C.REGISTER_FEATURES) == set(register.FEATURES)
+
+
+def test_nested_tables_validation_and_prescreen_are_set_from_toml():
+    d = base()
+    d["build"] = {
+        "reconstruct": {"known_poses": {"rounds": 4}, "learned": {"pair_max_distance_m": 25.0}},
+        "register": {"acceptance": {"max_elevation_deg": 75.0, "min_focal_ratio": 0.2}, "learned": {"top_k": 4}},
+        "validate": {"modern_sample": 5, "prescreen": {"min_edge_f1": 0.3}, "diagnostics": {"work_long_side": 320}},
+    }
+    cfg = parse_scene_config(d, "scene.toml")
+    assert cfg.build.reconstruct.known_poses.rounds == 4 and cfg.build.reconstruct.learned.pair_max_distance_m == 25.0
+    assert (
+        cfg.build.register.acceptance.max_elevation_deg == 75.0 and cfg.build.register.acceptance.min_focal_ratio == 0.2
+    )
+    assert cfg.build.register.learned.top_k == 4
+    assert cfg.build.validate.modern_sample == 5 and cfg.build.validate.prescreen.min_edge_f1 == 0.3
+    assert cfg.build.validate.diagnostics.work_long_side == 320
+    assert parse_scene_config(tomllib.loads(dump_toml(cfg)), "round trip") == cfg

@@ -13,7 +13,7 @@ from histscene.build.epipolar_rematch import epipolar_matches
 from histscene.build.known_poses import can_use_known_poses, rotation_at_centre
 from histscene.build.rigs import cam_from_enu_heading
 from histscene.build.run import local_scene_config
-from histscene.config import ReconstructConfig
+from histscene.config import KnownPosesConfig, ReconstructConfig
 from histscene.demo import build_scene, render_view
 from histscene.geometry import Pose, enu_to_geodetic, geodetic_to_enu, umeyama
 from histscene.layout import SceneLayout, read_json
@@ -240,7 +240,7 @@ def test_a_learned_features_database_maps_like_the_sift_one(panorama_scene, tmp_
         check.close()
     manifest = pd.read_parquet(layout.manifest("contemporary"))
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
-    kp_cfg = ReconstructConfig(known_pose_guided_matching=False)
+    kp_cfg = ReconstructConfig(known_poses=KnownPosesConfig(guided_matching=False))
     recon, _ = reconstruct_known_poses(tmp_path / "learned.db", manifest, origin, kp_cfg)
     assert recon.num_reg_images() >= 20 and recon.num_points3D() > 100
 
@@ -298,7 +298,7 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
     heading = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
 
     def turn_spread_deg(refine: bool) -> float:
-        kp_cfg = ReconstructConfig(known_pose_guided_matching=False, known_pose_refine_rotation=refine)
+        kp_cfg = ReconstructConfig(known_poses=KnownPosesConfig(guided_matching=False, refine_rotation=refine))
         recon, _ = reconstruct_known_poses(layout.database, manifest, origin, kp_cfg, rotations=start)
         turns = [
             # cam_from_world = cam_from_enu (at the start) @ enu_from_model: the model-wide rotation
@@ -347,7 +347,9 @@ def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(pan
     from histscene.build.known_poses import reconstruct_known_poses
 
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
-    recon, info = reconstruct_known_poses(db, manifest, origin, ReconstructConfig(known_pose_guided_matching=False))
+    recon, info = reconstruct_known_poses(
+        db, manifest, origin, ReconstructConfig(known_poses=KnownPosesConfig(guided_matching=False))
+    )
     assert info["frames_registered_at_panorama_centre"] >= 1
     posed = {im.name for im in recon.images.values() if im.has_pose}
     assert p44 in posed

@@ -9,7 +9,7 @@ import torch
 
 from histscene.build import learned
 from histscene.build.pose_solve import Registration, solve_pose
-from histscene.config import RegisterConfig
+from histscene.config import LearnedConfig, RegisterConfig
 from histscene.geometry import look_at_cam_from_world
 
 F, W, H = 500.0, 640, 480
@@ -116,7 +116,7 @@ def test_correspondences_triangulate_matches_from_posed_frames_and_pnp_recovers_
         feats[i] = features(pose, F, (W, H), 0.3)
     truth = look_at_cam_from_world(np.array([1.0, -6.0, 2.5]), target + [0, 0, 1.0])
     query = features(truth, 700.0, (800, 600), 0.5)
-    cfg = RegisterConfig(learned_top_k=3, learned_min_pair_inliers=25)
+    cfg = RegisterConfig(learned=LearnedConfig(top_k=3, min_pair_inliers=25))
     q, xyz, stats = learned.correspondences(query, _Frames(poses, feats), _IdentityMatcher(labels), cfg)
     assert stats["retrieved_frames"] == 3 and stats["verified_frames"] == 3  # frame 4 sees nothing: not retrieved
     true_xyz = pts[labels[id(query)][q]]
@@ -124,12 +124,17 @@ def test_correspondences_triangulate_matches_from_posed_frames_and_pnp_recovers_
     assert len(q) > 0.5 * len(labels[id(query)])
     assert np.median(err) < 0.05 and np.mean(err < 0.5) > 0.97  # wrong matches do not become points
     # retrieval of one frame only: one centre, nothing to triangulate, unless its covisible frames are added
-    one = dict(learned_top_k=1, learned_min_pair_inliers=25)
+    one = dict(top_k=1, min_pair_inliers=25)
     q1, _, st1 = learned.correspondences(
-        query, _Frames(poses, feats), _IdentityMatcher(labels), RegisterConfig(**one, learned_covisible_frames=0)
+        query,
+        _Frames(poses, feats),
+        _IdentityMatcher(labels),
+        RegisterConfig(learned=LearnedConfig(**one, covisible_frames=0)),
     )
     assert len(q1) == 0
-    q1, _, st1 = learned.correspondences(query, _Frames(poses, feats), _IdentityMatcher(labels), RegisterConfig(**one))
+    q1, _, st1 = learned.correspondences(
+        query, _Frames(poses, feats), _IdentityMatcher(labels), RegisterConfig(learned=LearnedConfig(**one))
+    )
     assert st1["covisible_frames"] >= 1 and len(q1) > 0.5 * len(labels[id(query)])
     rec = solve_pose(Registration(width=800, height=600), query.kp, q, np.arange(len(q)),
                      type("P", (), {"xyz": dict(enumerate(xyz))})(), cfg, metric=True, ground_z=0.0)  # fmt: skip
@@ -155,8 +160,10 @@ def _write_checkpoints(folder, swap=False):
 
 def test_learned_matcher_loads_its_checkpoint_files_and_runs(tmp_path):
     states = _write_checkpoints(tmp_path / "w")
-    cfg = RegisterConfig(features="aliked-lightglue", learned_weights_dir=str(tmp_path / "w"), learned_max_keypoints=64,
-                         learned_device="cpu")  # fmt: skip
+    cfg = RegisterConfig(
+        features="aliked-lightglue",
+        learned=LearnedConfig(weights_dir=str(tmp_path / "w"), max_keypoints=64, device="cpu"),
+    )
     m = learned.LearnedMatcher(cfg)
     for key, net in (("extractor", m.extractor), ("matcher", m.matcher)):
         for name, value in net.state_dict().items():
@@ -176,11 +183,11 @@ def test_learned_matcher_loads_its_checkpoint_files_and_runs(tmp_path):
 
 def test_learned_matcher_names_a_missing_or_wrong_checkpoint(tmp_path, monkeypatch):
     monkeypatch.delenv(learned.WEIGHTS_ENV, raising=False)
-    cfg = RegisterConfig(features="aliked-lightglue", learned_weights_dir=str(tmp_path / "none"))
+    cfg = RegisterConfig(features="aliked-lightglue", learned=LearnedConfig(weights_dir=str(tmp_path / "none")))
     with pytest.raises(FileNotFoundError, match="aliked-n16.pth.*aliked_lightglue.pth"):
         learned.LearnedMatcher(cfg)
     _write_checkpoints(tmp_path / "swapped", swap=True)
-    cfg = RegisterConfig(features="aliked-lightglue", learned_weights_dir=str(tmp_path / "swapped"))
+    cfg = RegisterConfig(features="aliked-lightglue", learned=LearnedConfig(weights_dir=str(tmp_path / "swapped")))
     with pytest.raises(ValueError, match="aliked-n16.pth: not a aliked-n16.pth checkpoint"):
         learned.LearnedMatcher(cfg)
     monkeypatch.setenv(learned.WEIGHTS_ENV, str(tmp_path / "env"))

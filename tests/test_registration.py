@@ -180,6 +180,35 @@ def test_acceptance_rule_refuses_each_failure_reason():
     assert any("above the ground" in r for r in acceptance(Registration(**bad), cfg, metric=True, ground_z=0.0))
 
 
+def test_the_sky_and_focal_bounds_are_the_configured_ones():
+    """A view 70° above the horizon is refused at the default 60° and accepted with max_elevation_deg = 75;
+    a focal length of 0.25× the image size is refused at the default 0.3× and accepted with 0.2×."""
+    from histscene.config import AcceptanceConfig
+
+    up = _look(np.array([0.0, 0, 1.6]), np.array([0.0, 10 * np.cos(np.radians(70)), 1.6 + 10 * np.sin(np.radians(70))]))
+    rec = Registration(**_rec(qvec_wxyz=up.qvec_wxyz.tolist(), tvec=up.translation.tolist()))
+    assert acceptance(rec, RegisterConfig(), metric=True, ground_z=0.0) == ["looks 70° above the horizon"]
+    loose = RegisterConfig(acceptance=AcceptanceConfig(max_elevation_deg=75.0))
+    assert acceptance(rec, loose, metric=True, ground_z=0.0) == []
+    assert acceptance(rec, RegisterConfig(), metric=False, ground_z=0.0) == []  # no up direction without metric
+    level = _look(np.array([0.0, 0, 1.6]), np.array([0.0, 10, 1.6]))
+    wide = Registration(**_rec(qvec_wxyz=level.qvec_wxyz.tolist(), tvec=level.translation.tolist(), focal_px=160.0))
+    assert acceptance(wide, RegisterConfig(), metric=True, ground_z=0.0) == [
+        "focal length 160 px is 0.25× the image size"
+    ]
+    wider = RegisterConfig(acceptance=AcceptanceConfig(min_focal_ratio=0.2))
+    assert acceptance(wide, wider, metric=True, ground_z=0.0) == []
+
+
+def test_a_registration_record_round_trips_through_its_json_and_refuses_unknown_fields():
+    rec = Registration(width=640, height=480, status="refused", failure_reason="x", num_inliers=12, via={"a": 3})
+    data = rec.to_json()
+    assert "qvec_wxyz" not in data and data["via"] == {"a": 3}  # unset fields are left out of the file
+    assert Registration.from_json(json.loads(json.dumps(data))) == rec
+    with pytest.raises(ValueError, match="work/x.json: unknown registration field"):
+        Registration.from_json({**data, "bogus": 1}, "work/x.json")
+
+
 def test_the_rmse_bound_is_in_the_pixels_the_features_were_detected_in():
     """A scan stored at 2048 px whose features were detected at 1024 px is judged like the same scan at 1024 px."""
     cfg = RegisterConfig()

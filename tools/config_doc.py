@@ -18,7 +18,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def table(cls, title: str) -> str:
     body = inspect.getsource(cls)
-    lines = [f"### {title}", "", "| key | default | meaning |", "|---|---|---|"]
+    lines = [f"### {title}", ""]
+    if cls.__doc__ and not cls.__doc__.startswith(cls.__name__ + "("):
+        lines += [" ".join(cls.__doc__.split()), ""]
+    lines += ["| key | default | meaning |", "|---|---|---|"]
     for f in dataclasses.fields(cls):
         if f.default is not dataclasses.MISSING:
             default = repr(f.default)
@@ -45,7 +48,11 @@ def main() -> None:
         "A scene is described by a TOML file: the built-in ones live in `histscene/scenes/*.toml`",
         "(`histscene scenes` lists them); `histscene build path/to/scene.toml` builds your own. The resolved config",
         "(defaults filled in) is saved as `config.toml` in the scene folder. Unknown keys and wrong types are errors",
-        "that name the key.",
+        "that name the key; a mode string (`pairing`, `mapper`, `mapper_preset`, `features`, `preprocess`, `matching`,",
+        "`learned.device`) is checked against its choices when the config loads. A key of an older, flat layout",
+        "(`known_pose_*`, `learned_*`, `guided_*`, the acceptance rule's thresholds, `propagate`) is refused with a",
+        "message naming its table and key now. What the settings were measured to do is in",
+        "[REGISTRATION.md](REGISTRATION.md#settings-and-their-measured-effect) and [VALIDATION.md](VALIDATION.md).",
         "This page is generated from the config dataclasses by `python tools/config_doc.py`.",
         "",
         "```toml",
@@ -64,9 +71,18 @@ def main() -> None:
         table(C.SourceConfig, "`[[sources]]`"),
         table(C.BuildConfig, "`[build]`"),
         table(C.ReconstructConfig, "`[build.reconstruct]`"),
+        table(C.KnownPosesConfig, "`[build.reconstruct.known_poses]`"),
+        table(C.ReconstructLearnedConfig, "`[build.reconstruct.learned]`"),
         table(C.AlignConfig, "`[build.align]`"),
         table(C.RegisterConfig, "`[build.register]`"),
+        table(C.AcceptanceConfig, "`[build.register.acceptance]`"),
+        table(C.GuidedConfig, "`[build.register.guided]`"),
+        table(C.PropagationConfig, "`[build.register.propagation]`"),
+        table(C.LearnedConfig, "`[build.register.learned]`"),
         table(C.FilterConfig, "`[build.filter]`"),
+        table(C.ValidateConfig, "`[build.validate]`"),
+        table(C.DiagnosticsConfig, "`[build.validate.diagnostics]`"),
+        table(C.PrescreenConfig, "`[build.validate.prescreen]`"),
         table(C.NeuralConfig, "`[build.neural]`"),
         "### `[sources.options]` of the `demo` source",
         "",

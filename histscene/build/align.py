@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from histscene.build.ingest import read_manifest
-from histscene.build.reconstruct import load_model
 from histscene.config import SceneConfig
 from histscene.geometry import (
     Sim3,
@@ -34,6 +33,7 @@ from histscene.geometry import (
     sim3_to_pycolmap,
     up_from_cameras,
 )
+from histscene.io import load_model
 from histscene.layout import SceneLayout, read_json, write_json
 
 log = logging.getLogger("histscene.align")

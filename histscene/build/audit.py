@@ -18,10 +18,10 @@ import pandas as pd
 
 from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
-from histscene.build.reconstruct import load_model
 from histscene.build.register import read_registration
 from histscene.config import SceneConfig
 from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3, rotation_angle_deg
+from histscene.io import load_model
 from histscene.layout import SceneLayout, read_json, write_json
 
 log = logging.getLogger("histscene.audit")

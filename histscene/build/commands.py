@@ -97,5 +97,5 @@ def _weights(args) -> int:
     for name, path in files.items():
         print(f"{name}: {path} (published SHA-256 checked)")
     if args.dir:
-        print(f"set build.register.learned_weights_dir = {str(args.dir)!r} or $HISTSCENE_LIGHTGLUE_WEIGHTS to use them")
+        print(f"set build.register.learned.weights_dir = {str(args.dir)!r} or $HISTSCENE_LIGHTGLUE_WEIGHTS to use them")
     return 0

@@ -1,5 +1,5 @@
 """Guided re-matching of posed contemporary pairs along the epipolar lines of their known relative pose
-(``build.reconstruct.known_pose_guided_matching``), replacing the chance fundamental-matrix fits of the
+(``build.reconstruct.known_poses.guided_matching``), replacing the chance fundamental-matrix fits of the
 verification."""
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def epipolar_matches(
     lines2 = h1 @ f.T  # (n, 3) epipolar lines in image 2
     lines1 = h2 @ f  # (m, 3) epipolar lines in image 1
     alg = np.abs(h2 @ lines2.T)  # (m, n): |x2ᵀ F x1|
-    band = cfg.known_pose_guided_band_px
+    band = cfg.known_poses.guided_band_px
     near = (alg <= band * np.hypot(lines2[:, 0], lines2[:, 1])[None, :]) & (
         alg <= band * np.hypot(lines1[:, 0], lines1[:, 1])[:, None]
     )
@@ -52,7 +52,7 @@ def epipolar_matches(
         nxt = idx + 1
         has_second = (nxt < len(r)) & (r[np.minimum(nxt, len(r) - 1)] == r[idx])
         second = np.where(has_second, d[np.minimum(nxt, len(r) - 1)], np.inf)
-        ok = (d[idx] <= cfg.known_pose_guided_max_distance) & (d[idx] < cfg.known_pose_guided_ratio * second)
+        ok = (d[idx] <= cfg.known_poses.guided_max_distance) & (d[idx] < cfg.known_poses.guided_ratio * second)
         return dict(zip(r[idx][ok].tolist(), c[idx][ok].tolist(), strict=True))
 
     j_of_i = best(i, j)
@@ -106,7 +106,7 @@ def guided_rematch(database: Path, recon: pycolmap.Reconstruction, cfg: Reconstr
             matches = epipolar_matches(*features(i1), *features(i2), f / np.linalg.norm(f), cfg)
             n_old = len(old[pid].inlier_matches) if pid in old else 0
             before += n_old
-            if len(matches) < cfg.known_pose_min_matches:
+            if len(matches) < cfg.known_poses.min_matches:
                 after += n_old
                 continue
             geom = pycolmap.TwoViewGeometry()

@@ -119,7 +119,7 @@ def _initial_rig_poses(
 
 def _ba_options(cfg: ReconstructConfig, *, refine_rotation: bool = True) -> pycolmap.BundleAdjustmentOptions:
     ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = cfg.known_pose_refine_focal
+    ba.refine_focal_length = cfg.known_poses.refine_focal
     ba.refine_principal_point = False
     ba.refine_extra_params = False
     ba.refine_sensor_from_rig = False
@@ -148,8 +148,8 @@ def _tri_options(angle_deg: float, reproj_px: float, seed: int) -> pycolmap.Incr
 def _mapper_options(cfg: ReconstructConfig, reproj_px: float) -> pycolmap.IncrementalMapperOptions:
     opts = pycolmap.IncrementalMapperOptions()
     opts.filter_max_reproj_error = reproj_px
-    opts.filter_min_tri_angle = cfg.known_pose_min_tri_angle_deg
-    opts.abs_pose_min_num_inliers = cfg.known_pose_pnp_min_inliers
+    opts.filter_min_tri_angle = cfg.known_poses.min_tri_angle_deg
+    opts.abs_pose_min_num_inliers = cfg.known_poses.pnp_min_inliers
     opts.abs_pose_min_inlier_ratio = 0.1
     opts.abs_pose_refine_focal_length = False
     opts.abs_pose_refine_extra_params = False
@@ -182,9 +182,7 @@ def rotation_at_centre(
         return None, best
 
     def kabsch(b: np.ndarray, d: np.ndarray) -> np.ndarray:
-        u, _, vt = np.linalg.svd(b.T @ d)
-        fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-        return u @ fix @ vt
+        return umeyama(d, b, with_scale=False, centred=False).rotation
 
     cos_max = np.cos(max_angle_rad)
     for _ in range(iterations):
@@ -236,7 +234,7 @@ def _register_at_centre(
                 xy.append(p2d.xy)
                 xyz.append(recon.points3D[point_id].xyz)
                 break
-    if len(xy) < cfg.known_pose_pnp_min_inliers:
+    if len(xy) < cfg.known_poses.pnp_min_inliers:
         return 0
     rays = np.asarray(camera.cam_from_img(np.asarray(xy, float)), float)
     bearings = np.c_[rays, np.ones(len(rays))]
@@ -245,7 +243,7 @@ def _register_at_centre(
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
 
     def allowed(r: np.ndarray) -> bool:
-        return heading_in_range(heading_of(r), heading_range, cfg.known_pose_heading_margin_deg)
+        return heading_in_range(heading_of(r), heading_range, cfg.known_poses.heading_margin_deg)
 
     r, inl = rotation_at_centre(
         bearings,
@@ -255,7 +253,7 @@ def _register_at_centre(
         rng=rng,
         allowed=None if heading_range is None else allowed,
     )
-    if r is None or int(inl.sum()) < cfg.known_pose_pnp_min_inliers:
+    if r is None or int(inl.sum()) < cfg.known_poses.pnp_min_inliers:
         return 0
     frame = recon.frames[image.frame_id]
     frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ np.asarray(centre, float))
@@ -366,7 +364,7 @@ def _adjust_bundle(mapper, recon, cfg: ReconstructConfig, opts, gps_by_image: di
     Without priors: the mapper's own global bundle adjustment (gauge fixed by two frames: scale and
     position drift with the weak matches).
     """
-    ba = _ba_options(cfg, refine_rotation=cfg.known_pose_refine_rotation)
+    ba = _ba_options(cfg, refine_rotation=cfg.known_poses.refine_rotation)
     if gps_by_image is None:
         mapper.adjust_global_bundle(opts, ba)
         return
@@ -422,7 +420,7 @@ def reconstruct_known_poses(
     frame starts at its reference frame's; ``reconstruct.homography_rotations``).
     """
     recon, diag = _mapping_pass(database, manifest, origin, cfg, rotations)
-    if not cfg.known_pose_guided_matching:
+    if not cfg.known_poses.guided_matching:
         return recon, diag
     t0 = time.perf_counter()
     guided = guided_rematch(database, recon, cfg)
@@ -444,7 +442,7 @@ def _mapping_pass(
     db = pycolmap.Database.open(database)
     try:
         cache_opts = pycolmap.DatabaseCacheOptions()
-        cache_opts.min_num_matches = cfg.known_pose_min_matches
+        cache_opts.min_num_matches = cfg.known_poses.min_matches
         cache_opts.ignore_watermarks = True  # "Google"/author credits in the corners match across panoramas
         cache = pycolmap.DatabaseCache.create(db, cache_opts)
     finally:
@@ -452,7 +450,7 @@ def _mapping_pass(
     mapper = pycolmap.IncrementalMapper(cache)
     recon = pycolmap.Reconstruction()
     mapper.begin_reconstruction(recon)
-    gps = _initial_rig_poses(recon, manifest, origin, cfg.known_pose_height_m, rotations)
+    gps = _initial_rig_poses(recon, manifest, origin, cfg.known_poses.height_m, rotations)
     if len(gps) < 2:
         raise ValueError(
             f"{database}: known-pose mapping needs ≥ 2 frames with GPS and heading, found {len(gps)} "
@@ -460,17 +458,19 @@ def _mapping_pass(
         )
     initial = _centre_spread(recon, gps)
 
-    tri = _tri_options(cfg.known_pose_initial_angle_deg, cfg.known_pose_initial_angle_deg * 2, cfg.seed)
+    tri = _tri_options(cfg.known_poses.initial_angle_deg, cfg.known_poses.initial_angle_deg * 2, cfg.seed)
     for image_id in tqdm(sorted(recon.reg_image_ids()), desc="triangulate (known poses)", leave=False):
         mapper.triangulate_image(tri, image_id)
     n_initial_points = recon.num_points3D()
     log.info(f"known poses: {len(gps)} rig frames placed from GPS + heading, {n_initial_points} points")
 
     # tighten from the initial tolerance down to COLMAP's 2° / 4 px
-    start = cfg.known_pose_initial_angle_deg
-    steps = np.geomspace(start, 2.0, max(cfg.known_pose_rounds, 2))
+    start = cfg.known_poses.initial_angle_deg
+    steps = np.geomspace(start, 2.0, max(cfg.known_poses.rounds, 2))
     rounds = [(float(a), float(max(4.0, 2 * a))) for a in steps]
-    gps_by_image = _gps_by_image(recon, manifest, origin, cfg.known_pose_height_m) if cfg.known_pose_gps_prior else None
+    gps_by_image = (
+        _gps_by_image(recon, manifest, origin, cfg.known_poses.height_m) if cfg.known_poses.gps_prior else None
+    )
     _refine(mapper, recon, cfg, rounds, "known poses", gps_by_image)
 
     # frames without a heading (or without GPS). A frame shares its panorama's centre, so where that centre
@@ -494,7 +494,7 @@ def _mapping_pass(
             centre = group_centre.get(groups.get(image.name, ""))
             heading_range = ranges.get(image.name)
             alone = len(_image_ids(recon.frames[image.frame_id])) == 1  # rig frames' sensors move together: PnP
-            if cfg.known_pose_centre_rotation and centre is not None and alone:
+            if cfg.known_poses.centre_rotation and centre is not None and alone:
                 if _register_at_centre(recon, graph, image_id, centre, cfg, rng, heading_range):
                     mapper.triangulate_image(tri, image_id)
                     added += 1
@@ -504,12 +504,12 @@ def _mapping_pass(
                 continue
             offset = np.inf if centre is None else float(np.linalg.norm(image.projection_center() - centre))
             off_range = heading_range is not None and not heading_in_range(
-                heading_of(image.cam_from_world().rotation.matrix()), heading_range, cfg.known_pose_heading_margin_deg
+                heading_of(image.cam_from_world().rotation.matrix()), heading_range, cfg.known_poses.heading_margin_deg
             )
-            if offset > cfg.known_pose_pnp_max_offset_m or off_range:
+            if offset > cfg.known_poses.pnp_max_offset_m or off_range:
                 _drop_frame(recon, image.frame_id)
                 refused.add(image_id)
-                n_pnp_refused += int(offset > cfg.known_pose_pnp_max_offset_m)
+                n_pnp_refused += int(offset > cfg.known_poses.pnp_max_offset_m)
                 n_off_range += int(off_range)
                 continue
             mapper.triangulate_image(tri, image_id)
@@ -538,7 +538,7 @@ def _mapping_pass(
     # rig frames that nothing but their GPS supports keep no pose
     n_unsupported = 0
     for frame_id in list(recon.reg_frame_ids()):
-        if _frame_points(recon, frame_id) < cfg.known_pose_min_frame_points:
+        if _frame_points(recon, frame_id) < cfg.known_poses.min_frame_points:
             _drop_frame(recon, frame_id)
             n_unsupported += 1
     final = _centre_spread(recon, gps)

@@ -114,36 +114,36 @@ def acceptance(result: Registration, cfg: RegisterConfig, *, metric: bool, groun
     stored at that resolution.
     """
     reasons = []
-    r = result
-    if r.num_inliers < cfg.min_inliers:
-        reasons.append(f"{r.num_inliers} inliers < {cfg.min_inliers}")
-    if r.inlier_ratio < cfg.min_inlier_ratio:
-        reasons.append(f"inlier ratio {r.inlier_ratio:.2f} < {cfg.min_inlier_ratio}")
+    r, rule = result, cfg.acceptance
+    if r.num_inliers < rule.min_inliers:
+        reasons.append(f"{r.num_inliers} inliers < {rule.min_inliers}")
+    if r.inlier_ratio < rule.min_inlier_ratio:
+        reasons.append(f"inlier ratio {r.inlier_ratio:.2f} < {rule.min_inlier_ratio}")
     scale = _or(r.feature_scale, 1.0)
-    if r.reproj_rmse_px / scale > cfg.max_rmse_px:
+    if r.reproj_rmse_px / scale > rule.max_rmse_px:
         at = f" ({r.reproj_rmse_px / scale:.2f} px at the features' scale, 1/{scale:.2f})" if scale > 1 else ""
-        reasons.append(f"reprojection RMSE {r.reproj_rmse_px:.2f} px{at} > {cfg.max_rmse_px}")
+        reasons.append(f"reprojection RMSE {r.reproj_rmse_px:.2f} px{at} > {rule.max_rmse_px}")
     rel_f = r.focal_px / max(r.width, r.height)
-    if not 0.3 <= rel_f <= 10:
+    if not rule.min_focal_ratio <= rel_f <= rule.max_focal_ratio:
         reasons.append(f"focal length {r.focal_px:.0f} px is {rel_f:.2f}× the image size")
     pose = r.pose()
-    if _or(r.depth_spread, np.inf) < cfg.min_depth_spread:
+    if _or(r.depth_spread, np.inf) < rule.min_depth_spread:
         reasons.append(
             f"weak perspective: the inliers' depths span {100 * r.depth_spread:.1f} % of their distance "
-            f"(< {100 * cfg.min_depth_spread:.0f} %), so focal length and distance cannot be told apart"
+            f"(< {100 * rule.min_depth_spread:.0f} %), so focal length and distance cannot be told apart"
         )
-    if _or(r.rotation_std_deg, 0) > cfg.max_rotation_std_deg:
-        reasons.append(f"rotation uncertain (σ {r.rotation_std_deg:.2f}° > {cfg.max_rotation_std_deg}°)")
-    if metric and _or(r.centre_std_m, 0) > cfg.max_centre_std_m:
+    if _or(r.rotation_std_deg, 0) > rule.max_rotation_std_deg:
+        reasons.append(f"rotation uncertain (σ {r.rotation_std_deg:.2f}° > {rule.max_rotation_std_deg}°)")
+    if metric and _or(r.centre_std_m, 0) > rule.max_centre_std_m:
         d = _or(r.distance_m, np.nan)
         of = f", {100 * r.centre_std_m / d:.1f} % of its {d:.0f} m distance" if d > 0 else ""
-        reasons.append(f"camera centre uncertain (σ {r.centre_std_m:.2f} m{of} > {cfg.max_centre_std_m} m)")
+        reasons.append(f"camera centre uncertain (σ {r.centre_std_m:.2f} m{of} > {rule.max_centre_std_m} m)")
     if metric:
         height = pose.centre[2] - ground_z
-        if not cfg.min_height_m <= height <= cfg.max_height_m:
-            reasons.append(f"camera {height:.1f} m above the ground (allowed {cfg.min_height_m}…{cfg.max_height_m})")
+        if not rule.min_height_m <= height <= rule.max_height_m:
+            reasons.append(f"camera {height:.1f} m above the ground (allowed {rule.min_height_m}…{rule.max_height_m})")
         elevation = np.degrees(np.arcsin(np.clip(pose.optical_axis[2], -1, 1)))
-        if elevation > 60:
+        if elevation > rule.max_elevation_deg:
             reasons.append(f"looks {elevation:.0f}° above the horizon")
     return reasons
 
@@ -182,11 +182,11 @@ def guided_rounds(
     point per feature). Returns the correspondences, the solution and the per-round stats.
     """
     rounds = []
-    for _ in range(cfg.guided_rounds):
+    for _ in range(cfg.guided.rounds):
         pose, focal, mask = solution
         gq, gp, st = index.guided_match(
             kp, desc, pose, (focal, w / 2.0, h / 2.0), (w, h),
-            radius_px=cfg.guided_radius_px, ratio=cfg.guided_ratio, max_distance=cfg.guided_max_distance,
+            radius_px=cfg.guided.radius_px, ratio=cfg.guided.ratio, max_distance=cfg.guided.max_distance,
         )  # fmt: skip
         cq, cp = np.r_[q[mask], gq], np.r_[pids[mask], gp]
         _, first = np.unique(cp, return_index=True)
@@ -237,7 +237,7 @@ def solve_pose(
         rec.failure_reason = f"PnP-RANSAC found no pose from {len(q)} correspondences"
         return rec
     direct_inliers, direct_ratio = int(solution[2].sum()), float(solution[2].mean())
-    if desc is not None and not cfg.naive and cfg.guided_rounds and direct_inliers >= cfg.guided_min_inliers:
+    if desc is not None and not cfg.naive and cfg.guided.rounds and direct_inliers >= cfg.guided.min_inliers:
         q, pids, solution, rounds = guided_rounds(kp, desc, q, pids, solution, index, cfg, w, h)
         rec.guided_rounds = rounds
     pose, focal, mask = solution

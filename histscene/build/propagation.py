@@ -33,19 +33,22 @@ def propagate(
     features in ``keeps`` (from ``register.register_image``), its verified pairwise matches with every registered
     photo carry that photo's PnP inlier tracks (feature -> point3D) over; together with its own direct
     correspondences they go through the same PnP, refinement and acceptance rule. Repeats for
-    ``cfg.propagation_rounds`` rounds (a photo registered in one round can anchor others in the next).
+    ``cfg.propagation.rounds`` rounds (a photo registered in one round can anchor others in the next).
     Updates ``records`` and ``keeps`` in place; returns the number of photos newly registered. The record's
     ``provenance`` says ``reached: through historic`` and lists the photos ``via`` which its tracks came.
     """
     added = 0
-    for round_no in range(1, cfg.propagation_rounds + 1):
+    for round_no in range(1, cfg.propagation.rounds + 1):
         sources = {
             i: k
             for i, k in keeps.items()
             if records[i].status == "registered"
             and "inlier_q" in k
-            and (records[i].centre_std_m is None or records[i].centre_std_m <= cfg.anchor_max_centre_std_m)
-            and (records[i].rotation_std_deg is None or records[i].rotation_std_deg <= cfg.anchor_max_rotation_std_deg)
+            and (records[i].centre_std_m is None or records[i].centre_std_m <= cfg.propagation.anchor_max_centre_std_m)
+            and (
+                records[i].rotation_std_deg is None
+                or records[i].rotation_std_deg <= cfg.propagation.anchor_max_rotation_std_deg
+            )
         }  # only well-determined poses anchor others: an imprecise pose's inliers hold wrong tracks
         targets = [i for i, k in keeps.items() if records[i].status != "registered" and len(k.get("kp", ()))]
         if not sources or not targets:
@@ -82,11 +85,11 @@ def propagate(
                 # anchoring validated: the photo's own matches to the contemporary model must agree
                 support = direct_support(rec, t, index, cfg)
                 rec.direct_inliers = support
-                if support < cfg.min_direct_inliers_propagated:
+                if support < cfg.propagation.min_direct_inliers:
                     rec.status = "refused"
                     rec.failure_reason = (
                         f"refused: only {support} of its direct 2D-3D matches agree with the pose reached through "
-                        f"historic photos (need ≥ {cfg.min_direct_inliers_propagated})"
+                        f"historic photos (need ≥ {cfg.propagation.min_direct_inliers})"
                     )
             if rec.status == "registered":
                 t.update(probe)

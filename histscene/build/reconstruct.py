@@ -217,7 +217,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             map_db = Path(tmp) / "learned.db"
             learned_info = match_contemporary(tmp_db, map_db, layout, manifest, origin, cfg, scene.build.register)
             times["learned_match_s"] = time.perf_counter() - t0
-            cfg = dataclasses.replace(cfg, known_pose_guided_matching=False)  # SIFT descriptors: not in this database
+            # guided re-matching compares SIFT descriptors, which this database does not hold
+            cfg = dataclasses.replace(cfg, known_poses=dataclasses.replace(cfg.known_poses, guided_matching=False))
         t0 = time.perf_counter()
         models, preset, known = MAPPERS[mapper](
             map_db, layout, manifest, origin, cfg, rigs, n_priors, Path(tmp), rotations=rotations
@@ -271,12 +272,3 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         f"{model.num_points3D()} points, mean reprojection error {summary['mean_reprojection_error_px']:.2f} px"
     )
     return summary
-
-
-def load_model(layout: SceneLayout, frame: str = "enu") -> pycolmap.Reconstruction:
-    """The scene's SfM model, in the ENU frame (after align) or the model's own frame."""
-    path = layout.enu_model_dir if frame == "enu" else layout.model_dir
-    if not (path / "images.bin").exists():
-        stage = "align" if frame == "enu" else "reconstruct"
-        raise FileNotFoundError(f"{path} has no COLMAP model: run the {stage} stage first")
-    return pycolmap.Reconstruction(str(path))

@@ -29,10 +29,9 @@ from histscene.build.ingest import read_manifest
 from histscene.build.point_index import PointIndex
 from histscene.build.pose_solve import Registration, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
-from histscene.build.reconstruct import load_model
 from histscene.build.sift import feature_stream, historic_features, sift_max_side
 from histscene.config import RegisterConfig, SceneConfig
-from histscene.io import read_rgb
+from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout, read_json, write_json, write_parquet
 
 log = logging.getLogger("histscene.register")
@@ -138,9 +137,9 @@ def register_learned(path, frames, matcher, cfg: RegisterConfig, *, metric: bool
     t0 = time.perf_counter()
     rgb = read_rgb(path)
     h, w = rgb.shape[:2]
-    query = matcher.extract(rgb, cfg.learned_max_side)
+    query = matcher.extract(rgb, cfg.learned.max_side)
     rec = Registration(
-        width=w, height=h, num_features=len(query.kp), feature_scale=feature_scale(w, h, cfg.learned_max_side),
+        width=w, height=h, num_features=len(query.kp), feature_scale=feature_scale(w, h, cfg.learned.max_side),
         extract_seconds=time.perf_counter() - t0,
     )  # fmt: skip
     if len(query.kp) == 0:
@@ -151,7 +150,8 @@ def register_learned(path, frames, matcher, cfg: RegisterConfig, *, metric: bool
     rec.num_matches = stats["verified"]
     rec.num_lifted, rec.lifted_by = stats["lifted"], stats["lifted_by"]
     points = SimpleNamespace(xyz=dict(enumerate(xyz)))
-    rule = dataclasses.replace(cfg, max_rmse_px=cfg.learned_max_rmse_px)  # learned keypoints, triangulated points
+    # learned keypoints and triangulated points: the RMSE bound of [build.register.learned]
+    rule = dataclasses.replace(cfg, acceptance=dataclasses.replace(cfg.acceptance, max_rmse_px=cfg.learned.max_rmse_px))
     return solve_pose(rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z)
 
 
@@ -161,14 +161,14 @@ def method_description(cfg: RegisterConfig, features: str | None = None) -> str:
         return "naive SIFT + PnP"
     if (features or cfg.features) == "aliked-lightglue":
         return (
-            f"ALIKED + LightGlue with {cfg.learned_top_k} retrieved frames, F-RANSAC, 3-D through the model's "
+            f"ALIKED + LightGlue with {cfg.learned.top_k} retrieved frames, F-RANSAC, 3-D through the model's "
             "tracks or by triangulation (lifted_by) -> PnP-RANSAC + refinement"
         )
     match = {
         "global": "one index of all model observations",
         "retrieval": f"retrieval of {cfg.retrieval_top_k} frames, pairwise matching + F-RANSAC",
     }.get(cfg.matching, cfg.matching)
-    guided = f" -> guided matching ({cfg.guided_radius_px:g} px)" if cfg.guided_rounds else ""
+    guided = f" -> guided matching ({cfg.guided.radius_px:g} px)" if cfg.guided.rounds else ""
     return f"SIFT ({cfg.preprocess}) -> {match} -> PnP-RANSAC{guided} + refinement"
 
 
@@ -216,8 +216,6 @@ def _resume(ctx: _Context, manifest: pd.DataFrame, overwrite: bool) -> tuple[dic
 
 def _feature_paths(cfg: RegisterConfig, layout: SceneLayout) -> tuple[bool, bool, bool]:
     """(sift, learned, learned_model): which registrations run, checked against how the model was built."""
-    if cfg.features not in FEATURES:
-        raise ValueError(f"build.register.features {cfg.features!r} must be one of {', '.join(FEATURES)}")
     recon = read_json(layout.reconstruct_report) if layout.reconstruct_report.exists() else {}
     learned_model = recon.get("features") == "aliked-lightglue"
     if learned_model and cfg.features != "sift":
@@ -227,7 +225,7 @@ def _feature_paths(cfg: RegisterConfig, layout: SceneLayout) -> tuple[bool, bool
         if built != features_tag(cfg):
             raise ValueError(
                 f"{layout.reconstruct_report}: the model's tracks are learned features {built!r}, but "
-                f"build.register asks for {features_tag(cfg)!r} (learned_max_keypoints / learned_max_side): "
+                f"build.register asks for {features_tag(cfg)!r} (build.register.learned max_keypoints / max_side): "
                 "use the reconstruct stage's settings, or rebuild it"
             )
     learned = cfg.features != "sift" and not cfg.naive
@@ -303,7 +301,12 @@ def _register_pending(ctx: _Context, pending: list, records: dict[str, Registrat
 def _propagate(ctx: _Context, records: dict[str, Registration]) -> int:
     """Joint registration of the photos left unregistered; their new records are written. Returns how many."""
     cfg, work = ctx.cfg, ctx.layout.registration_work
-    if not (cfg.propagate and ctx.sift and not cfg.naive and any(r.status != "registered" for r in records.values())):
+    if not (
+        cfg.propagation.enabled
+        and ctx.sift
+        and not cfg.naive
+        and any(r.status != "registered" for r in records.values())
+    ):
         return 0
     keeps = {i: k for i in records if (k := load_keep(work / f"{i}.npz")) is not None}
     if ctx.index is None:

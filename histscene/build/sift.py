@@ -23,8 +23,6 @@ def preprocess(grey: np.ndarray, cfg: RegisterConfig) -> np.ndarray:
     """Contrast normalisation of a greyscale uint8 image (H, W) as configured."""
     if cfg.preprocess == "none" or cfg.naive:
         return grey
-    if cfg.preprocess not in PREPROCESS:
-        raise ValueError(f"build.register.preprocess {cfg.preprocess!r} must be one of {sorted(PREPROCESS)}")
     return PREPROCESS[cfg.preprocess](grey, cfg)
 
 

@@ -11,8 +11,6 @@ from histscene.layout import SceneLayout
 
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     """Validate every registered historic pose of ``scene``; returns a JSON-able summary."""
-    from histscene.review.validation import ValidateConfig, validate_poses
+    from histscene.review.validation import validate_poses
 
-    # SceneConfig has no [build.validate] table yet; a scene may add one later with ValidateConfig's fields
-    config = getattr(scene.build, "validate", None) or ValidateConfig()
-    return validate_poses(layout, config=config, overwrite=overwrite)
+    return validate_poses(layout, config=scene.build.validate, overwrite=overwrite)

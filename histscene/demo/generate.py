@@ -31,6 +31,7 @@ from histscene.demo.render import render_view
 from histscene.demo.scene import DemoScene
 from histscene.demo.world import MONUMENT_BOUNDS, SQUARE_HALF, STREET_END, STREET_HALF, build_scene
 from histscene.geometry import Pose, enu_to_geodetic, look_at_cam_from_world
+from histscene.io import sha256_file
 from histscene.layout import SceneLayout, atomic_path, read_json, write_json, write_parquet
 
 log = logging.getLogger(__name__)
@@ -396,10 +397,6 @@ def render_shots(scene: DemoScene, shots: list[Shot], preset: DemoPreset, seed: 
         yield from pool.map(_encoded_in_worker, shots, [preset] * n, [seed] * n, chunksize=4)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def _date(rng: np.random.Generator, role: str, preset: DemoPreset) -> tuple[str, int]:
     if role == "contemporary":
         day = dt.date(2023, 4, 1) + dt.timedelta(days=int(rng.integers(0, 540)))
@@ -451,7 +448,7 @@ def generate(
 
     def reusable(shot: Shot) -> bool:
         prev = previous.get(shot.image_id)
-        return prev is not None and path_of(shot).exists() and _sha256(path_of(shot)) == prev["sha256"]
+        return prev is not None and path_of(shot).exists() and sha256_file(path_of(shot)) == prev["sha256"]
 
     todo = [shot for shot in shots if not reusable(shot)]
     # the default demo renders ~140 images (~12 s on one core); the tiny one is not worth starting processes

@@ -84,15 +84,14 @@ def load_image(path: str | Path) -> np.ndarray:
 
     Raises UnreadableImage (naming the file) when it is missing or cannot be decoded.
     """
-    import cv2
+    from histscene.io import ImageError, read_rgb
 
-    path = Path(path)
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if bgr is None:
-        reason = "no such file" if data is None else "cannot be decoded as an image"
-        raise UnreadableImage(f"{path}: {reason}")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    try:
+        return read_rgb(Path(path))
+    except FileNotFoundError:
+        raise UnreadableImage(f"{path}: no such file") from None
+    except ImageError as err:
+        raise UnreadableImage(f"{path}: cannot be decoded as an image ({err})") from err
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:

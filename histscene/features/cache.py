@@ -13,25 +13,16 @@ An entry is valid only while the image's content digest (the manifest's sha256) 
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from pathlib import Path
 
 import numpy as np
 
 from histscene.features.base import Embedder, UnreadableImage, describe_digest, load_image
+from histscene.io import sha256_file
 from histscene.layout import atomic_path, read_json, write_json
 
 log = logging.getLogger(__name__)
-
-
-def file_digest(path: str | Path) -> str:
-    """sha256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class FeatureCache:
@@ -94,7 +85,7 @@ def encode_cached(
                 unreadable[image_id] = f"{path}: no such file"
                 log.warning("skipping %s: %s", image_id, unreadable[image_id])
                 continue
-            digest = file_digest(path)
+            digest = sha256_file(path)
         hit = None if overwrite else cache.get(image_id, digest)
         if hit is not None:
             features[image_id] = hit

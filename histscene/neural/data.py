@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from histscene.geometry import Pose
+from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout
 from histscene.neural.config import TensorfConfig
 
@@ -56,19 +57,9 @@ class SceneData:
     num_images: int  # all model images (the size of the appearance-code table)
 
 
-def read_model(layout: SceneLayout):
-    """The ENU-frame SfM model (``pycolmap.Reconstruction``), with a clear error if it is missing."""
-    import pycolmap
-
-    path = layout.enu_model_dir
-    if not (path / "images.bin").exists() and not (path / "images.txt").exists():
-        raise FileNotFoundError(f"{path}: no SfM model in the ENU frame (run the reconstruct and align stages)")
-    return pycolmap.Reconstruction(str(path))
-
-
 def camera_centres(layout: SceneLayout) -> np.ndarray:
     """Centres (M, 3) ENU metres of the posed images of the ENU model (the viewpoints of the ray-cache snap)."""
-    rec = read_model(layout)
+    rec = load_model(layout)
     out = []
     for im in rec.images.values():
         if im.has_pose:
@@ -226,10 +217,11 @@ def pinhole_dirs(K: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _load_view(image, camera, index: int, path: Path, max_size: int) -> View:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise FileNotFoundError(f"{path}: image {image.name!r} of the SfM model is missing or unreadable")
-    h0, w0 = bgr.shape[:2]
+    try:
+        rgb = read_rgb(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: image {image.name!r} of the SfM model is missing") from None
+    h0, w0 = rgb.shape[:2]
     if (w0, h0) != (camera.width, camera.height):
         raise ValueError(
             f"{path}: image is {w0}x{h0} px but camera {camera.camera_id} in the model is "
@@ -238,8 +230,8 @@ def _load_view(image, camera, index: int, path: Path, max_size: int) -> View:
     scale = min(1.0, max_size / max(w0, h0))
     w, h = max(1, round(w0 * scale)), max(1, round(h0 * scale))
     if (w, h) != (w0, h0):
-        bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    rgb = rgb.astype(np.float32) / 255.0
     u, v = np.meshgrid((np.arange(w) + 0.5) * (w0 / w), (np.arange(h) + 0.5) * (h0 / h))
     xy = camera.cam_from_img(np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64))
     dirs = np.concatenate([np.asarray(xy, float), np.ones((xy.shape[0], 1))], axis=1)
@@ -254,7 +246,7 @@ def load_scene(layout: SceneLayout, cfg: TensorfConfig) -> SceneData:
 
     Held out: every ``cfg.holdout_every``-th image in name order (a fixed share, independent of the seed).
     """
-    rec = read_model(layout)
+    rec = load_model(layout)
     where = str(layout.enu_model_dir)
     points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)

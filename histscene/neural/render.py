@@ -99,9 +99,10 @@ def _build(layout: SceneLayout, cfg: TensorfConfig, *, overwrite: bool, progress
         cached = load_ray_cache(layout).params
         cache_ok = cached.get("checkpoint") == meta and cached.get("config") == dataclasses.asdict(cfg.ray_cache)
     if not cache_ok:
-        from histscene.neural.data import camera_axes, read_model
+        from histscene.io import load_model as load_sfm_model
+        from histscene.neural.data import camera_axes
 
-        centres, axes = camera_axes(im for im in read_model(layout).images.values() if im.has_pose)
+        centres, axes = camera_axes(im for im in load_sfm_model(layout).images.values() if im.has_pose)
         cache = build_ray_cache(model, cfg.ray_cache, progress=progress, viewpoints=centres, view_axes=axes)
         cache.params["checkpoint"] = meta
         save_ray_cache(layout.ray_cache, cache)

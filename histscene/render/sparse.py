@@ -126,12 +126,9 @@ def median_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float
 
 def load_points(model_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """xyz (N, 3) float64 and rgb (N, 3) uint8 of a COLMAP model's points3D."""
-    import pycolmap
+    from histscene.io import read_model
 
-    model_dir = Path(model_dir)
-    if not model_dir.is_dir():
-        raise FileNotFoundError(f"{model_dir}: no SfM model (run the reconstruct and align stages first)")
-    rec = pycolmap.Reconstruction(str(model_dir))
+    rec = read_model(Path(model_dir))
     pts = rec.points3D
     xyz = np.array([p.xyz for p in pts.values()], float).reshape(-1, 3)
     rgb = np.array([p.color for p in pts.values()], np.uint8).reshape(-1, 3)

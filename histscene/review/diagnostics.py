@@ -7,24 +7,10 @@ NaN when the mask is empty. See docs/VALIDATION.md for the definitions and why t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
-
-@dataclass(kw_only=True)
-class DiagnosticsConfig:
-    work_long_side: int = 480  # px: images are compared at this size (speed; Table 3 needs structure, not detail)
-    blur_sigma_px: float = 1.0  # Gaussian pre-smoothing for gradients (px at work size): sparse renders are noisy
-    canny_sigma: float = 2.0  # skimage Canny sigma (px at work size)
-    canny_low_quantile: float = 0.80  # quantile thresholds: contrast-independent (historic scans vary a lot)
-    canny_high_quantile: float = 0.90
-    edge_tolerance_frac: float = 0.005  # edge match tolerance as a fraction of the image diagonal (3 px at 480x360)
-    edge_tolerance_min_px: float = 1.5  # never stricter than this (px)
-    min_coverage: float = 0.02  # share of the image the render must cover, else the image scores are NaN
-    render_smooth_sigma_px: float = 2.0  # blur of the render grey (px at work size): hides splat boundaries; on
-    # the built demo it lifts the ROC AUC of gradient NCC at (1 deg, 0.5 m) from 0.57 to 0.74 (docs/VALIDATION.md)
+from histscene.config import DiagnosticsConfig
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:

@@ -7,19 +7,8 @@ benchmark/bench_validate.py on the demo (docs/VALIDATION.md has the numbers and 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
-
-@dataclass(kw_only=True)
-class PrescreenConfig:
-    min_points_in_view: int = 30  # fewer sparse points than this cannot support a pose check
-    min_render_coverage: float = 0.05  # share of the image the render must cover to compare anything
-    # The two image thresholds were fitted on the built demo's perturbation study (benchmark/bench_validate.py):
-    # on 6 of its 12 historic images, the highest recall of (1 deg, 0.5 m) poses at precision >= 0.9; on the
-    # other 6 they gave precision 0.95, recall 0.59 (sparse renderer). Gradient NCC is the more pose-sensitive.
-    min_edge_f1: float = 0.275
-    min_grad_ncc: float = 0.05
-    max_reproj_error_px: float = 4.0  # when tracks exist: mean error of observed points (PnP gate is 8 px)
+from histscene.config import PrescreenConfig
 
 
 def prescreen(row: dict, config: PrescreenConfig) -> tuple[str, str]:

@@ -17,7 +17,9 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from histscene.config import ValidateConfig
 from histscene.geometry import Pose
+from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout, atomic_path, write_parquet
 from histscene.review import decisions as dec
 from histscene.review.diagnostics import (
@@ -28,31 +30,9 @@ from histscene.review.diagnostics import (
     reprojection_stats,
     to_grey,
 )
-from histscene.review.prescreen import PrescreenConfig, prescreen
+from histscene.review.prescreen import prescreen
 
 log = logging.getLogger(__name__)
-
-TABLE_VERSION = 1  # bump when the diagnostics change meaning, so old rows are recomputed
-
-
-@dataclass(kw_only=True)
-class ValidateConfig:
-    renderer: str = "auto"  # auto (neural when a TensoRF is trained, else sparse) | sparse | neural
-    modern_sample: int = 20  # contemporary images scored as Table 3's "Modern" column (paper: a sample)
-    seed: int = 0  # seeds the contemporary sample
-    overlay_long_side: int = 960  # px of the reprojected-points overlay
-    diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)
-    prescreen: PrescreenConfig = field(default_factory=PrescreenConfig)
-
-    def digest(self) -> str:
-        d = asdict(self)
-        # thresholds change only the proposals; the sample and the renderer choice do not change a row's
-        # meaning (the renderer that ran is part of each row's key)
-        for k in ("prescreen", "modern_sample", "seed", "renderer"):
-            d.pop(k)
-        d["version"] = TABLE_VERSION
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
-
 
 @dataclass(kw_only=True)
 class Query:
@@ -235,16 +215,6 @@ def undistort_to_pinhole(image: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray
     return out, K
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; FileNotFoundError / ValueError naming the file."""
-    if not Path(path).exists():
-        raise FileNotFoundError(f"{path}: image file is missing")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{path}: not a readable image")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
 def check_image(q: Query, image_rgb: np.ndarray, renderer, rec_xyz: np.ndarray, config: ValidateConfig) -> dict:
     """Diagnostics of one query: render at its pose, compare, reproject. Returns a row plus ``_arrays``."""
     cam = q.camera
@@ -331,15 +301,12 @@ def validate_poses(layout: SceneLayout, *, config: ValidateConfig | None = None,
     Rows whose image, pose, renderer and config are unchanged are kept from the previous run unless
     ``overwrite``. Returns a JSON-able summary.
     """
-    import pycolmap
 
     from histscene.render import select_renderer
 
     config = config or ValidateConfig()
     t0 = time.perf_counter()
-    if not layout.enu_model_dir.is_dir():
-        raise FileNotFoundError(f"{layout.enu_model_dir}: no ENU model (run the reconstruct and align stages first)")
-    rec = pycolmap.Reconstruction(str(layout.enu_model_dir))
+    rec = load_model(layout, frame="enu")
     rec_xyz = np.array([p.xyz for p in rec.points3D.values()], float).reshape(-1, 3)
     queries, problems = load_queries(layout, rec, config)
     renderer = select_renderer(layout, config.renderer)

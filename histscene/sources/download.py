@@ -24,6 +24,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from histscene.io import sha256_file
 from histscene.sources.http import HttpClient, SourceError, TransientError
 
 log = logging.getLogger(__name__)
@@ -133,21 +134,13 @@ def _existing(task: DownloadTask) -> Path | None:
     return None
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _resume(task: DownloadTask, ledger: Ledger, root: Path) -> DownloadResult | None:
     """The finished result if the file on disk is complete and matches the ledger, else None (and delete it)."""
     p = _existing(task)
     if p is None:
         return None
     e = ledger.entries.get(task.image_id)
-    sha = _sha256_file(p)
+    sha = sha256_file(p)
     if e is not None and e.get("sha256") == sha and e.get("url") == task.url:
         return DownloadResult(
             image_id=task.image_id,

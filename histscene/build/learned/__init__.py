@@ -6,11 +6,11 @@ matcher finds hundreds of correct correspondences where SIFT finds a handful. Th
 points are SIFT tracks, so the learned matches are lifted to 3-D by triangulation instead:
 
 1. every posed contemporary frame gets ALIKED features once (cached in ``registration/learned/``);
-2. per historic photo, the ``learned_top_k`` frames with the most mutual nearest neighbours of its descriptors
+2. per historic photo, the ``learned.top_k`` frames with the most mutual nearest neighbours of its descriptors
    (one matrix product per frame) are matched with LightGlue and verified by a fundamental-matrix RANSAC;
 3. a historic keypoint matched in two frames whose camera centres differ (different panoramas or positions) is
    triangulated from those frames' known poses (ENU metres), kept when the rays meet at ≥
-   ``learned_min_angle_deg`` and reproject within ``verify_max_error_px`` in every frame that saw it;
+   ``learned.min_angle_deg`` and reproject within ``verify_max_error_px`` in every frame that saw it;
 4. the historic keypoints and their triangulated points go through the same PnP-RANSAC with unknown focal
    length, refinement and acceptance rule as the SIFT path (``pose_solve.solve_pose``).
 

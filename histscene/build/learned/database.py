@@ -138,7 +138,7 @@ def match_contemporary(
 
     ``source_db``: the matched SIFT database (cameras, rigs and frames are copied from it); pairs from
     :func:`overlap_pairs`; each pair's LightGlue matches verified by a fundamental-matrix RANSAC
-    (``register_cfg.verify_max_error_px``) and kept with ≥ ``cfg.learned_min_pair_inliers`` inliers.
+    (``register_cfg.verify_max_error_px``) and kept with ≥ ``cfg.learned.min_pair_inliers`` inliers.
     """
     from histscene.build.known_poses import group_gps_centres
 
@@ -151,13 +151,13 @@ def match_contemporary(
     for dup, primary in dups.items():
         feats[dup] = feats[primary]
     extract_s = time.perf_counter() - t0
-    _, centres = group_gps_centres(manifest, origin, cfg.known_pose_height_m)
-    pairs = overlap_pairs(manifest, centres, max_distance_m=cfg.learned_pair_max_distance_m)
+    _, centres = group_gps_centres(manifest, origin, cfg.known_poses.height_m)
+    pairs = overlap_pairs(manifest, centres, max_distance_m=cfg.learned.pair_max_distance_m)
     log.info(f"reconstruct: LightGlue on {len(pairs)} pairs of overlapping views in different panoramas")
     t0 = time.perf_counter()
     matches: dict[tuple[str, str], np.ndarray] = {}
     # verified matches per pair, cached (an interrupted build resumes; other settings: another folder)
-    key = f"{register_cfg.learned_max_keypoints}-{register_cfg.learned_max_side}-{register_cfg.verify_max_error_px:g}"
+    key = f"{register_cfg.learned.max_keypoints}-{register_cfg.learned.max_side}-{register_cfg.verify_max_error_px:g}"
     cache = layout.learned_features / f"pairs-{key}"
     cache.mkdir(parents=True, exist_ok=True)
     for a, b in tqdm(pairs, desc="LightGlue (contemporary)", unit="pair", disable=None):
@@ -168,7 +168,7 @@ def match_contemporary(
             _, m = verified_match(matcher, feats[a], feats[b], register_cfg.verify_max_error_px)
             with atomic_path(path) as tmp, open(tmp, "wb") as fh:
                 np.save(fh, m)
-        if len(m) >= cfg.learned_min_pair_inliers:
+        if len(m) >= cfg.learned.min_pair_inliers:
             matches[(a, b)] = m
     info = learned_database(source_db, target_db, feats, matches)
     counts = [len(m) for m in matches.values()]

@@ -111,17 +111,17 @@ def correspondences(
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """2-D/3-D correspondences of a historic photo: (query keypoint indices (K,), points (K, 3) ENU, stats)."""
     scores = {i: mutual_neighbours(query.desc, frames.features[i].desc) for i in frames.ids}
-    top = sorted(scores, key=lambda i: (-scores[i], i))[: cfg.learned_top_k]
+    top = sorted(scores, key=lambda i: (-scores[i], i))[: cfg.learned.top_k]
     per_kp: dict[int, list[tuple[int, int]]] = {}  # query keypoint -> [(frame, frame keypoint)]
     stats = {"retrieved_frames": len(top), "verified_frames": 0, "matches": 0, "verified": 0}
     queue, done, verified = list(top), set(), []
     expanded = bool(frames.point_ids)  # lifting through the model's tracks needs no second view
     while True:
-        if not expanded and (not queue or len(verified) >= cfg.learned_covisible_after):
+        if not expanded and (not queue or len(verified) >= cfg.learned.covisible_after):
             # triangulation needs a second view with a baseline: the model's best covisible frames at other
             # positions, of the frames verified so far (retrieval alone often finds one panorama only)
             expanded = True
-            extra = [j for i in verified for j in frames.covisible(i, cfg.learned_covisible_frames) if j not in done]
+            extra = [j for i in verified for j in frames.covisible(i, cfg.learned.covisible_frames) if j not in done]
             queue = list(dict.fromkeys(extra)) + queue
             stats["covisible_frames"] = len(set(extra))
         if not queue:
@@ -133,7 +133,7 @@ def correspondences(
         f = frames.features[image_id]
         raw, m = verified_match(matcher, query, f, cfg.verify_max_error_px)
         stats["matches"] += raw
-        if len(m) < cfg.learned_min_pair_inliers:
+        if len(m) < cfg.learned.min_pair_inliers:
             continue
         verified.append(image_id)
         stats["verified_frames"] += 1
@@ -166,7 +166,7 @@ def correspondences(
             p, camera = cache[image_id]
             obs.append((p, np.asarray(camera.cam_from_img(uv.reshape(1, 2)), float).reshape(2)))
             focals.append(float(camera.mean_focal_length()))
-        x = triangulate(obs, min_angle_deg=cfg.learned_min_angle_deg, max_error_px=cfg.verify_max_error_px,
+        x = triangulate(obs, min_angle_deg=cfg.learned.min_angle_deg, max_error_px=cfg.verify_max_error_px,
                         focal_px=focals)  # fmt: skip
         if x is not None:
             q.append(a)

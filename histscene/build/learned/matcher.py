@@ -36,10 +36,10 @@ class LearnedMatcher:
 
         paths = weight_paths(cfg)
         self.torch = torch
-        self.device = pick_device(None if cfg.learned_device == "auto" else cfg.learned_device)
+        self.device = pick_device(None if cfg.learned.device == "auto" else cfg.learned.device)
         self.cfg = cfg
         self.extractor = KF.ALIKED(
-            model_name="aliked-n16", max_num_keypoints=cfg.learned_max_keypoints, detection_threshold=0.0
+            model_name="aliked-n16", max_num_keypoints=cfg.learned.max_keypoints, detection_threshold=0.0
         )
         self.matcher = KF.LightGlue(features=None, input_dim=128)
         for name, net in (("extractor", self.extractor), ("matcher", self.matcher)):
@@ -106,18 +106,20 @@ def verified_match(matcher, a: Features, b: Features, max_error_px: float) -> tu
 
 
 def mutual_neighbours(a: np.ndarray, b: np.ndarray, min_similarity: float = 0.75) -> int:
-    """Number of mutual nearest neighbours between two sets of L2-normalised descriptors (retrieval score)."""
+    """Number of mutual nearest neighbours between two sets of L2-normalised descriptors a (N, D), b (M, D) whose
+    cosine similarity is at least ``min_similarity`` (retrieval score; ``kornia.feature.match_mnn``)."""
     if len(a) == 0 or len(b) == 0:
         return 0
-    sim = a @ b.T
-    ab, ba = sim.argmax(1), sim.argmax(0)
-    mutual = ba[ab] == np.arange(len(a))
-    return int((mutual & (sim[np.arange(len(a)), ab] >= min_similarity)).sum())
+    import kornia.feature as KF
+    import torch
+
+    dist, _ = KF.match_mnn(torch.from_numpy(np.ascontiguousarray(a)), torch.from_numpy(np.ascontiguousarray(b)))
+    return int((dist[:, 0] <= np.sqrt(2.0 - 2.0 * min_similarity)).sum())  # unit vectors: |a-b|² = 2 - 2 a·b
 
 
 def features_tag(cfg: RegisterConfig) -> str:
     """What makes two runs' learned features the same: extractor, keypoint budget, image size."""
-    return f"aliked-n16/{cfg.learned_max_keypoints}/{cfg.learned_max_side}"
+    return f"aliked-n16/{cfg.learned.max_keypoints}/{cfg.learned.max_side}"
 
 
 def cached_features(layout: SceneLayout, name: str, matcher: LearnedMatcher) -> Features:
@@ -126,7 +128,7 @@ def cached_features(layout: SceneLayout, name: str, matcher: LearnedMatcher) -> 
     path = layout.learned_features / f"{Path(name).stem}.npz"
     f = _load_features(path, tag)
     if f is None:
-        f = matcher.extract(read_rgb(layout.abs(name)), matcher.cfg.learned_max_side)
+        f = matcher.extract(read_rgb(layout.abs(name)), matcher.cfg.learned.max_side)
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, kp=f.kp, desc=f.desc, size=np.array(f.size), tag=np.array(tag))
