@@ -353,3 +353,26 @@ def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(pan
     assert info["frames_registered_at_panorama_centre"] >= 1
     posed = {im.name for im in recon.images.values() if im.has_pose}
     assert p44 in posed
+
+
+def test_known_pose_points_are_coloured_and_validation_scores_their_renders(panorama_scene):
+    """The known-pose mapper's points take their colours from the images: a render of them is not black, so
+    pose validation scores gradient NCC and Edge F1 (NaN on an all-black render) and the pre-screen can pass."""
+    from histscene.build import align, register
+    from histscene.config import ValidateConfig
+    from histscene.io import load_model
+    from histscene.review.validation import validate_poses
+
+    cfg, layout, _ = panorama_scene
+    summary = reconstruct.run(scene=cfg, layout=layout)
+    model = load_model(layout, frame="model")
+    colours = np.array([p.color for p in model.points3D.values()], int)
+    assert summary["known_poses"]["points_coloured"] == int((colours.sum(1) > 0).sum()) > 0.95 * len(colours)
+    align.run(scene=cfg, layout=layout)
+    register.run(scene=cfg, layout=layout)
+    validate_poses(layout, config=ValidateConfig(renderer="sparse", modern_sample=5))
+    table = pd.read_parquet(layout.validation)
+    modern = table[table.role == "contemporary"]
+    assert len(modern) == 5 and (modern.status == "ok").all()
+    assert np.isfinite(modern.grad_ncc).all() and np.isfinite(modern.edge_f1).all()
+    assert (modern.prescreen == "accept").any()  # all-black renders: every pose refused

@@ -109,6 +109,10 @@ def _map_by_known_poses(database, layout, manifest, origin, cfg, rigs, n_priors,
     (``homography_rotations``); a rig frame starts at its reference frame's."""
     log.info("reconstruct: known-pose mapping (GPS + headings)")
     model, diag = reconstruct_known_poses(database, manifest, origin, cfg, rotations=rotations)
+    # the incremental mapper colours its points from the images; this path must too, or every render of the
+    # sparse points is black and pose validation cannot score a photo
+    model.extract_colors_for_all_images(str(layout.dir))
+    diag["points_coloured"] = sum(1 for p in model.points3D.values() if any(int(c) for c in p.color))
     return {0: model}, "known_poses", diag
 
 
