@@ -1,6 +1,6 @@
 """Regenerate docs/CONFIG.md from the config dataclasses (their field comments are the documentation).
 
-    python tools/config_doc.py
+python tools/config_doc.py
 """
 
 from __future__ import annotations

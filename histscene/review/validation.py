@@ -34,6 +34,7 @@ from histscene.review.prescreen import prescreen
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(kw_only=True)
 class Query:
     """One image to check: its pose (cam_from_world, ENU) and full-resolution pycolmap camera."""
