@@ -13,7 +13,7 @@ from baselines.registry import BASELINES, run_baseline
 from histscene.build import register as register_stage
 from histscene.build.pipeline import STAGES, build
 from histscene.build.run import build_scene
-from histscene.config import get_scene_config
+from histscene.config import LearnedConfig, get_scene_config
 from histscene.evaluation import evaluate
 from histscene.layout import SceneLayout
 
@@ -155,7 +155,7 @@ def test_reconstruction_repeats_exactly(tiny, tmp_path):
 
 
 def test_matching_in_several_processes_gives_the_matches_of_one(tiny, tmp_path):
-    from histscene.build.reconstruct import match_pairs
+    from histscene.build.sfm_features import match_pairs
 
     pairs = [tuple(line.split()) for line in tiny.pairs.read_text().splitlines()]
     assert len(pairs) >= 200  # enough for two processes
@@ -199,8 +199,8 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
     shutil.copytree(tiny.dir, layout.dir)
     cfg = get_scene_config("demo-tiny")
     cfg.build.register = dataclasses.replace(
-        cfg.build.register, features="aliked-lightglue", learned_weights_dir=str(weights), learned_max_keypoints=256,
-        learned_max_side=320, learned_top_k=3, learned_device="cpu",
+        cfg.build.register, features="aliked-lightglue",
+        learned=LearnedConfig(weights_dir=str(weights), max_keypoints=256, max_side=320, top_k=3, device="cpu"),
     )  # fmt: skip
     summary = register_stage.run(scene=cfg, layout=layout, overwrite=True)
     assert summary["features"] == "aliked-lightglue" and summary["historic"] == 8

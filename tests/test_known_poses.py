@@ -9,10 +9,11 @@ import pytest
 from PIL import Image
 
 from histscene.build import align, ingest, reconstruct
-from histscene.build.known_poses import _epipolar_matches, can_use_known_poses, rotation_at_centre
+from histscene.build.epipolar_rematch import epipolar_matches
+from histscene.build.known_poses import can_use_known_poses, rotation_at_centre
 from histscene.build.rigs import cam_from_enu_heading
 from histscene.build.run import local_scene_config
-from histscene.config import ReconstructConfig
+from histscene.config import KnownPosesConfig, ReconstructConfig
 from histscene.demo import build_scene, render_view
 from histscene.geometry import Pose, enu_to_geodetic, geodetic_to_enu, umeyama
 from histscene.layout import SceneLayout, read_json
@@ -139,12 +140,12 @@ def test_guided_matching_keeps_only_epipolar_consistent_descriptor_matches():
     e = np.array([[0, -t2[2], t2[1]], [t2[2], 0, -t2[0]], [-t2[1], t2[0], 0]]) @ r2
     fmat = np.linalg.inv(k).T @ e @ np.linalg.inv(k)
     cfg = ReconstructConfig()
-    matches = _epipolar_matches(x1.astype(np.float32), desc, xy2, d2, fmat / np.linalg.norm(fmat), cfg)
+    matches = epipolar_matches(x1.astype(np.float32), desc, xy2, d2, fmat / np.linalg.norm(fmat), cfg)
     assert len(matches) >= 150  # of 200 (points whose epipolar bands cross keep a second candidate)
     assert np.all(matches[:, 0] == matches[:, 1])  # every match is the true one: no decoy (index >= 200)
     # a wrong pose (camera 2 yawed 20° more) puts the true correspondences off the band
     wrong = fmat @ (k @ cam_from_enu_heading(20.0) @ np.linalg.inv(k))
-    assert len(_epipolar_matches(x1.astype(np.float32), desc, xy2, d2, wrong / np.linalg.norm(wrong), cfg)) < 20
+    assert len(epipolar_matches(x1.astype(np.float32), desc, xy2, d2, wrong / np.linalg.norm(wrong), cfg)) < 20
 
 
 def test_rotation_at_a_known_centre_from_two_point_ransac():
@@ -165,10 +166,10 @@ def test_rotation_at_a_known_centre_from_two_point_ransac():
 
 def test_heading_ranges_are_read_from_the_gps_file_and_checked_with_wrap():
     from histscene.build.rigs import heading_in_range, heading_of, heading_ranges
-    from histscene.sources.local import _heading_range
+    from histscene.sources.local import heading_range
 
-    assert _heading_range("225:270") == [225.0, 270.0] and _heading_range("350:10") == [350.0, 10.0]
-    assert _heading_range("45") is None and _heading_range("a:b") is None and _heading_range(float("nan")) is None
+    assert heading_range("225:270") == [225.0, 270.0] and heading_range("350:10") == [350.0, 10.0]
+    assert heading_range("45") is None and heading_range("a:b") is None and heading_range(float("nan")) is None
     manifest = pd.DataFrame(
         {"path": ["a", "b"], "extra": ['{"pano_id": "P", "heading_range_deg": [350.0, 10.0]}', '{"pano_id": "P"}']}
     )
@@ -239,7 +240,7 @@ def test_a_learned_features_database_maps_like_the_sift_one(panorama_scene, tmp_
         check.close()
     manifest = pd.read_parquet(layout.manifest("contemporary"))
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
-    kp_cfg = ReconstructConfig(known_pose_guided_matching=False)
+    kp_cfg = ReconstructConfig(known_poses=KnownPosesConfig(guided_matching=False))
     recon, _ = reconstruct_known_poses(tmp_path / "learned.db", manifest, origin, kp_cfg)
     assert recon.num_reg_images() >= 20 and recon.num_points3D() > 100
 
@@ -286,7 +287,7 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
     by the same small rotation; no frame turns against another.
     """
     from histscene.build.known_poses import reconstruct_known_poses
-    from histscene.build.reconstruct import homography_rotations
+    from histscene.build.pano_rotations import homography_rotations
 
     cfg, layout, _ = panorama_scene
     if not layout.database.exists():
@@ -297,7 +298,7 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
     heading = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
 
     def turn_spread_deg(refine: bool) -> float:
-        kp_cfg = ReconstructConfig(known_pose_guided_matching=False, known_pose_refine_rotation=refine)
+        kp_cfg = ReconstructConfig(known_poses=KnownPosesConfig(guided_matching=False, refine_rotation=refine))
         recon, _ = reconstruct_known_poses(layout.database, manifest, origin, kp_cfg, rotations=start)
         turns = [
             # cam_from_world = cam_from_enu (at the start) @ enu_from_model: the model-wide rotation
@@ -318,7 +319,7 @@ def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(pan
     homography to the p4 frame it shares the most matches with, and joins the p4 rig."""
     import shutil
 
-    from histscene.build.reconstruct import sibling_rotations
+    from histscene.build.pano_rotations import sibling_rotations
     from histscene.build.rigs import heading_of, write_pano_rigs
 
     cfg, layout, _ = panorama_scene
@@ -346,7 +347,32 @@ def test_a_frame_without_heading_joins_its_rig_at_its_best_siblings_rotation(pan
     from histscene.build.known_poses import reconstruct_known_poses
 
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
-    recon, info = reconstruct_known_poses(db, manifest, origin, ReconstructConfig(known_pose_guided_matching=False))
+    recon, info = reconstruct_known_poses(
+        db, manifest, origin, ReconstructConfig(known_poses=KnownPosesConfig(guided_matching=False))
+    )
     assert info["frames_registered_at_panorama_centre"] >= 1
     posed = {im.name for im in recon.images.values() if im.has_pose}
     assert p44 in posed
+
+
+def test_known_pose_points_are_coloured_and_validation_scores_their_renders(panorama_scene):
+    """The known-pose mapper's points take their colours from the images: a render of them is not black, so
+    pose validation scores gradient NCC and Edge F1 (NaN on an all-black render) and the pre-screen can pass."""
+    from histscene.build import align, register
+    from histscene.config import ValidateConfig
+    from histscene.io import load_model
+    from histscene.review.validation import validate_poses
+
+    cfg, layout, _ = panorama_scene
+    summary = reconstruct.run(scene=cfg, layout=layout)
+    model = load_model(layout, frame="model")
+    colours = np.array([p.color for p in model.points3D.values()], int)
+    assert summary["known_poses"]["points_coloured"] == int((colours.sum(1) > 0).sum()) > 0.95 * len(colours)
+    align.run(scene=cfg, layout=layout)
+    register.run(scene=cfg, layout=layout)
+    validate_poses(layout, config=ValidateConfig(renderer="sparse", modern_sample=5))
+    table = pd.read_parquet(layout.validation)
+    modern = table[table.role == "contemporary"]
+    assert len(modern) == 5 and (modern.status == "ok").all()
+    assert np.isfinite(modern.grad_ncc).all() and np.isfinite(modern.edge_f1).all()
+    assert (modern.prescreen == "accept").any()  # all-black renders: every pose refused

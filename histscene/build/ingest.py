@@ -11,9 +11,9 @@ import logging
 
 import pandas as pd
 
-from histscene.build.images import ImageError, check_image, sha256_file
 from histscene.config import SceneConfig
 from histscene.errors import HistsceneError
+from histscene.io import ImageError, check_image, sha256_file
 from histscene.layout import ROLES, SceneLayout, write_json, write_parquet
 from histscene.sources import MANIFEST_COLUMNS, get_source, manifest_frame
 

@@ -6,7 +6,7 @@ inliers per pair, watermarks) it falls apart into fragments or collapses. Here t
 corrected:
 
 1. every panorama is one rig frame (``rigs.write_pano_rigs``: sensors rotated as their sibling homographies
-   say, ``reconstruct.homography_rotations``, else by their heading differences as level cameras) whose
+   say, ``pano_rotations.homography_rotations``, else by their heading differences as level cameras) whose
    initial pose is its GPS position (ENU metres about the scene origin, at an assumed camera height) and the
    rotation of its reference frame (from the homographies, else ``rigs.cam_from_enu_heading``);
 2. the database's verified matches are triangulated with these poses held fixed, first with a loose angular
@@ -26,7 +26,7 @@ corrected:
    (nothing supports them beyond GPS).
 
 With ``known_pose_guided_matching`` the posed pairs are then matched again along the epipolar lines of the
-model's poses (``guided_rematch``) and steps 1-5 run once more on those matches.
+model's poses (``epipolar_rematch.guided_rematch``) and steps 1-5 run once more on those matches.
 
 All poses are ``cam_from_world`` (OpenCV axes) in the scene's ENU frame (metres; held there by the GPS
 priors); the align stage fits the GPS again and reports the residual. The diagnostics include the
@@ -44,6 +44,7 @@ import pandas as pd
 import pycolmap
 from tqdm import tqdm
 
+from histscene.build.epipolar_rematch import guided_rematch
 from histscene.build.rigs import (
     cam_from_enu_heading,
     duplicate_primary,
@@ -72,7 +73,7 @@ def can_use_known_poses(manifest: pd.DataFrame) -> bool:
     return bool(with_pano >= 0.5 and posed >= 0.5)
 
 
-def _group_gps_centres(manifest: pd.DataFrame, origin, height_m: float) -> tuple[dict, dict]:
+def group_gps_centres(manifest: pd.DataFrame, origin, height_m: float) -> tuple[dict, dict]:
     """(path -> panorama group, group -> (3,) mean GPS centre in ENU metres, ``height_m`` above the origin)."""
     groups = pano_groups(manifest)
     by_group: dict[str, list[np.ndarray]] = {}
@@ -97,7 +98,7 @@ def _initial_rig_poses(
     """
     rotations = rotations or {}
     rows = manifest.set_index("path")
-    groups, group_centre = _group_gps_centres(manifest, origin, height_m)
+    groups, group_centre = group_gps_centres(manifest, origin, height_m)
     out: dict[int, np.ndarray] = {}
     for frame_id, frame in recon.frames.items():
         ref_cam = frame.rig.ref_sensor_id.id
@@ -118,7 +119,7 @@ def _initial_rig_poses(
 
 def _ba_options(cfg: ReconstructConfig, *, refine_rotation: bool = True) -> pycolmap.BundleAdjustmentOptions:
     ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = cfg.known_pose_refine_focal
+    ba.refine_focal_length = cfg.known_poses.refine_focal
     ba.refine_principal_point = False
     ba.refine_extra_params = False
     ba.refine_sensor_from_rig = False
@@ -147,8 +148,8 @@ def _tri_options(angle_deg: float, reproj_px: float, seed: int) -> pycolmap.Incr
 def _mapper_options(cfg: ReconstructConfig, reproj_px: float) -> pycolmap.IncrementalMapperOptions:
     opts = pycolmap.IncrementalMapperOptions()
     opts.filter_max_reproj_error = reproj_px
-    opts.filter_min_tri_angle = cfg.known_pose_min_tri_angle_deg
-    opts.abs_pose_min_num_inliers = cfg.known_pose_pnp_min_inliers
+    opts.filter_min_tri_angle = cfg.known_poses.min_tri_angle_deg
+    opts.abs_pose_min_num_inliers = cfg.known_poses.pnp_min_inliers
     opts.abs_pose_min_inlier_ratio = 0.1
     opts.abs_pose_refine_focal_length = False
     opts.abs_pose_refine_extra_params = False
@@ -181,9 +182,7 @@ def rotation_at_centre(
         return None, best
 
     def kabsch(b: np.ndarray, d: np.ndarray) -> np.ndarray:
-        u, _, vt = np.linalg.svd(b.T @ d)
-        fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-        return u @ fix @ vt
+        return umeyama(d, b, with_scale=False, centred=False).rotation
 
     cos_max = np.cos(max_angle_rad)
     for _ in range(iterations):
@@ -235,7 +234,7 @@ def _register_at_centre(
                 xy.append(p2d.xy)
                 xyz.append(recon.points3D[point_id].xyz)
                 break
-    if len(xy) < cfg.known_pose_pnp_min_inliers:
+    if len(xy) < cfg.known_poses.pnp_min_inliers:
         return 0
     rays = np.asarray(camera.cam_from_img(np.asarray(xy, float)), float)
     bearings = np.c_[rays, np.ones(len(rays))]
@@ -244,7 +243,7 @@ def _register_at_centre(
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
 
     def allowed(r: np.ndarray) -> bool:
-        return heading_in_range(heading_of(r), heading_range, cfg.known_pose_heading_margin_deg)
+        return heading_in_range(heading_of(r), heading_range, cfg.known_poses.heading_margin_deg)
 
     r, inl = rotation_at_centre(
         bearings,
@@ -254,7 +253,7 @@ def _register_at_centre(
         rng=rng,
         allowed=None if heading_range is None else allowed,
     )
-    if r is None or int(inl.sum()) < cfg.known_pose_pnp_min_inliers:
+    if r is None or int(inl.sum()) < cfg.known_poses.pnp_min_inliers:
         return 0
     frame = recon.frames[image.frame_id]
     frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(r), -r @ np.asarray(centre, float))
@@ -327,7 +326,7 @@ def _gps_by_image(recon: pycolmap.Reconstruction, manifest: pd.DataFrame, origin
 
     All frames of a panorama share its mean GPS position; images without GPS are left out.
     """
-    groups, centre = _group_gps_centres(manifest, origin, height_m)
+    groups, centre = group_gps_centres(manifest, origin, height_m)
     return {
         image_id: centre[groups[image.name]]
         for image_id, image in recon.images.items()
@@ -365,7 +364,7 @@ def _adjust_bundle(mapper, recon, cfg: ReconstructConfig, opts, gps_by_image: di
     Without priors: the mapper's own global bundle adjustment (gauge fixed by two frames: scale and
     position drift with the weak matches).
     """
-    ba = _ba_options(cfg, refine_rotation=cfg.known_pose_refine_rotation)
+    ba = _ba_options(cfg, refine_rotation=cfg.known_poses.refine_rotation)
     if gps_by_image is None:
         mapper.adjust_global_bundle(opts, ba)
         return
@@ -402,121 +401,6 @@ def _refine(
         )
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
-def _epipolar_matches(
-    x1: np.ndarray, d1: np.ndarray, x2: np.ndarray, d2: np.ndarray, f: np.ndarray, cfg: ReconstructConfig
-) -> np.ndarray:
-    """Guided matching of two images under a fundamental matrix ``f`` (x2ᵀ F x1 = 0).
-
-    ``x1`` (n, 2) / ``x2`` (m, 2): keypoints (px); ``d1`` (n, 128) / ``d2`` (m, 128): unit descriptors
-    (float32). A pair (i, j) is a candidate when each point lies within ``known_pose_guided_band_px`` of the
-    other's epipolar line; each feature keeps its most similar candidate when it beats the second-best
-    candidate by the ratio ``known_pose_guided_ratio`` (descriptor distances) and lies within
-    ``known_pose_guided_max_distance``; only mutual choices stay. Returns (k, 2) feature indices (uint32).
-    """
-    h1 = np.c_[x1, np.ones(len(x1), np.float32)].astype(np.float32)
-    h2 = np.c_[x2, np.ones(len(x2), np.float32)].astype(np.float32)
-    f = f.astype(np.float32)
-    lines2 = h1 @ f.T  # (n, 3) epipolar lines in image 2
-    lines1 = h2 @ f  # (m, 3) epipolar lines in image 1
-    alg = np.abs(h2 @ lines2.T)  # (m, n): |x2ᵀ F x1|
-    band = cfg.known_pose_guided_band_px
-    near = (alg <= band * np.hypot(lines2[:, 0], lines2[:, 1])[None, :]) & (
-        alg <= band * np.hypot(lines1[:, 0], lines1[:, 1])[:, None]
-    )
-    j, i = np.nonzero(near)  # candidate pairs, sparse: a few % of all
-    if len(i) == 0:
-        return np.zeros((0, 2), np.uint32)
-    dist = np.sqrt(np.maximum(2.0 - 2.0 * np.einsum("kd,kd->k", d1[i], d2[j]), 0.0))
-
-    def best(rows: np.ndarray, cols: np.ndarray) -> dict[int, int]:
-        """row -> its most similar candidate column, where the ratio test and the distance cap pass."""
-        order = np.lexsort((dist, rows))
-        r, c, d = rows[order], cols[order], dist[order]
-        first = np.r_[True, r[1:] != r[:-1]]  # first (smallest distance) entry of each row
-        idx = np.flatnonzero(first)
-        nxt = idx + 1
-        has_second = (nxt < len(r)) & (r[np.minimum(nxt, len(r) - 1)] == r[idx])
-        second = np.where(has_second, d[np.minimum(nxt, len(r) - 1)], np.inf)
-        ok = (d[idx] <= cfg.known_pose_guided_max_distance) & (d[idx] < cfg.known_pose_guided_ratio * second)
-        return dict(zip(r[idx][ok].tolist(), c[idx][ok].tolist(), strict=True))
-
-    j_of_i = best(i, j)
-    i_of_j = best(j, i)
-    out = [(a, b) for a, b in j_of_i.items() if i_of_j.get(b) == a]
-    return np.array(out, np.uint32).reshape(-1, 2)
-
-
-def guided_rematch(database: Path, recon: pycolmap.Reconstruction, cfg: ReconstructConfig) -> dict:
-    """Re-match every matched pair of posed images in different rig frames under their known relative pose.
-
-    The pose-derived fundamental matrix (current ``cam_from_world`` of both images, the model's cameras)
-    replaces the chance fundamental-matrix fits of the verification: the pair's two-view geometry in
-    ``database`` becomes the guided matches (``_epipolar_matches``; configuration CALIBRATED, E, F and
-    ``cam2_from_cam1`` from the poses). Pairs inside one rig frame (pure rotations) and pairs with an
-    unposed image keep theirs; a pair with fewer than ``known_pose_min_matches`` guided matches keeps its
-    old verification. Returns diagnostics (pairs, matches before/after).
-    """
-    db = pycolmap.Database.open(database)
-    try:
-        pair_ids, _ = db.read_all_matches()
-        old = dict(zip(*db.read_two_view_geometries(), strict=True))
-        feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-        def features(image_id: int) -> tuple[np.ndarray, np.ndarray]:
-            if image_id not in feats:
-                desc = db.read_descriptors(image_id).data.astype(np.float32)
-                desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-9)
-                feats[image_id] = (db.read_keypoints(image_id)[:, :2].astype(np.float32), desc)
-            return feats[image_id]
-
-        todo = []
-        for pid in pair_ids:
-            i1, i2 = (int(v) for v in pycolmap.pair_id_to_image_pair(pid))
-            if i1 not in recon.images or i2 not in recon.images:
-                continue
-            a, b = recon.images[i1], recon.images[i2]
-            if not (a.has_pose and b.has_pose) or a.frame_id == b.frame_id:
-                continue
-            rel = b.cam_from_world() * a.cam_from_world().inverse()
-            if np.linalg.norm(rel.translation) >= 0.5:  # else duplicates / one position: no epipolar geometry
-                todo.append((pid, i1, i2, rel))
-        rewritten: list[tuple[int, int, pycolmap.TwoViewGeometry]] = []
-        before = after = 0
-        for pid, i1, i2, rel in tqdm(todo, desc="guided matching (known poses)", leave=False):
-            t = np.asarray(rel.translation, float)
-            e = _skew(t / np.linalg.norm(t)) @ rel.rotation.matrix()
-            k1 = recon.cameras[recon.images[i1].camera_id].calibration_matrix()
-            k2 = recon.cameras[recon.images[i2].camera_id].calibration_matrix()
-            f = np.linalg.inv(k2).T @ e @ np.linalg.inv(k1)
-            matches = _epipolar_matches(*features(i1), *features(i2), f / np.linalg.norm(f), cfg)
-            n_old = len(old[pid].inlier_matches) if pid in old else 0
-            before += n_old
-            if len(matches) < cfg.known_pose_min_matches:
-                after += n_old
-                continue
-            geom = pycolmap.TwoViewGeometry()
-            geom.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-            geom.E, geom.F = e, f
-            geom.cam2_from_cam1 = rel
-            geom.inlier_matches = matches
-            rewritten.append((i1, i2, geom))
-            after += len(matches)
-        with pycolmap.DatabaseTransaction(db):
-            for i1, i2, geom in rewritten:
-                if db.exists_two_view_geometry(i1, i2):
-                    db.update_two_view_geometry(i1, i2, geom)
-                else:
-                    db.write_two_view_geometry(i1, i2, geom)
-    finally:
-        db.close()
-    n_pairs, n_rewritten = len(todo), len(rewritten)
-    return {"pairs_posed": n_pairs, "pairs_rewritten": n_rewritten, "matches_before": before, "matches_after": after}
-
-
 def reconstruct_known_poses(
     database: Path,
     manifest: pd.DataFrame,
@@ -535,19 +419,19 @@ def reconstruct_known_poses(
     ``first_pass``). ``rotations``: cam_from_enu of frames known better than from their recorded heading (a rig
     frame starts at its reference frame's; ``reconstruct.homography_rotations``).
     """
-    recon, diag = _map_known_poses(database, manifest, origin, cfg, rotations)
-    if not cfg.known_pose_guided_matching:
+    recon, diag = _mapping_pass(database, manifest, origin, cfg, rotations)
+    if not cfg.known_poses.guided_matching:
         return recon, diag
     t0 = time.perf_counter()
     guided = guided_rematch(database, recon, cfg)
     guided["seconds"] = round(time.perf_counter() - t0, 2)
     first = {"registered_images": recon.num_reg_images(), "points3D": recon.num_points3D()}
     log.info(f"known poses: guided matching under the first model's poses: {guided}")
-    recon, diag = _map_known_poses(database, manifest, origin, cfg, rotations)
+    recon, diag = _mapping_pass(database, manifest, origin, cfg, rotations)
     return recon, {**diag, "guided_matching": guided, "first_pass": first}
 
 
-def _map_known_poses(
+def _mapping_pass(
     database: Path,
     manifest: pd.DataFrame,
     origin: tuple[float, float, float],
@@ -558,7 +442,7 @@ def _map_known_poses(
     db = pycolmap.Database.open(database)
     try:
         cache_opts = pycolmap.DatabaseCacheOptions()
-        cache_opts.min_num_matches = cfg.known_pose_min_matches
+        cache_opts.min_num_matches = cfg.known_poses.min_matches
         cache_opts.ignore_watermarks = True  # "Google"/author credits in the corners match across panoramas
         cache = pycolmap.DatabaseCache.create(db, cache_opts)
     finally:
@@ -566,7 +450,7 @@ def _map_known_poses(
     mapper = pycolmap.IncrementalMapper(cache)
     recon = pycolmap.Reconstruction()
     mapper.begin_reconstruction(recon)
-    gps = _initial_rig_poses(recon, manifest, origin, cfg.known_pose_height_m, rotations)
+    gps = _initial_rig_poses(recon, manifest, origin, cfg.known_poses.height_m, rotations)
     if len(gps) < 2:
         raise ValueError(
             f"{database}: known-pose mapping needs ≥ 2 frames with GPS and heading, found {len(gps)} "
@@ -574,17 +458,19 @@ def _map_known_poses(
         )
     initial = _centre_spread(recon, gps)
 
-    tri = _tri_options(cfg.known_pose_initial_angle_deg, cfg.known_pose_initial_angle_deg * 2, cfg.seed)
+    tri = _tri_options(cfg.known_poses.initial_angle_deg, cfg.known_poses.initial_angle_deg * 2, cfg.seed)
     for image_id in tqdm(sorted(recon.reg_image_ids()), desc="triangulate (known poses)", leave=False):
         mapper.triangulate_image(tri, image_id)
     n_initial_points = recon.num_points3D()
     log.info(f"known poses: {len(gps)} rig frames placed from GPS + heading, {n_initial_points} points")
 
     # tighten from the initial tolerance down to COLMAP's 2° / 4 px
-    start = cfg.known_pose_initial_angle_deg
-    steps = np.geomspace(start, 2.0, max(cfg.known_pose_rounds, 2))
+    start = cfg.known_poses.initial_angle_deg
+    steps = np.geomspace(start, 2.0, max(cfg.known_poses.rounds, 2))
     rounds = [(float(a), float(max(4.0, 2 * a))) for a in steps]
-    gps_by_image = _gps_by_image(recon, manifest, origin, cfg.known_pose_height_m) if cfg.known_pose_gps_prior else None
+    gps_by_image = (
+        _gps_by_image(recon, manifest, origin, cfg.known_poses.height_m) if cfg.known_poses.gps_prior else None
+    )
     _refine(mapper, recon, cfg, rounds, "known poses", gps_by_image)
 
     # frames without a heading (or without GPS). A frame shares its panorama's centre, so where that centre
@@ -608,7 +494,7 @@ def _map_known_poses(
             centre = group_centre.get(groups.get(image.name, ""))
             heading_range = ranges.get(image.name)
             alone = len(_image_ids(recon.frames[image.frame_id])) == 1  # rig frames' sensors move together: PnP
-            if cfg.known_pose_centre_rotation and centre is not None and alone:
+            if cfg.known_poses.centre_rotation and centre is not None and alone:
                 if _register_at_centre(recon, graph, image_id, centre, cfg, rng, heading_range):
                     mapper.triangulate_image(tri, image_id)
                     added += 1
@@ -618,12 +504,12 @@ def _map_known_poses(
                 continue
             offset = np.inf if centre is None else float(np.linalg.norm(image.projection_center() - centre))
             off_range = heading_range is not None and not heading_in_range(
-                heading_of(image.cam_from_world().rotation.matrix()), heading_range, cfg.known_pose_heading_margin_deg
+                heading_of(image.cam_from_world().rotation.matrix()), heading_range, cfg.known_poses.heading_margin_deg
             )
-            if offset > cfg.known_pose_pnp_max_offset_m or off_range:
+            if offset > cfg.known_poses.pnp_max_offset_m or off_range:
                 _drop_frame(recon, image.frame_id)
                 refused.add(image_id)
-                n_pnp_refused += int(offset > cfg.known_pose_pnp_max_offset_m)
+                n_pnp_refused += int(offset > cfg.known_poses.pnp_max_offset_m)
                 n_off_range += int(off_range)
                 continue
             mapper.triangulate_image(tri, image_id)
@@ -652,7 +538,7 @@ def _map_known_poses(
     # rig frames that nothing but their GPS supports keep no pose
     n_unsupported = 0
     for frame_id in list(recon.reg_frame_ids()):
-        if _frame_points(recon, frame_id) < cfg.known_pose_min_frame_points:
+        if _frame_points(recon, frame_id) < cfg.known_poses.min_frame_points:
             _drop_frame(recon, frame_id)
             n_unsupported += 1
     final = _centre_spread(recon, gps)
