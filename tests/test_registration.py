@@ -211,7 +211,7 @@ def test_a_registration_record_round_trips_through_its_json_and_refuses_unknown_
 
 
 def test_a_pose_looking_at_the_sky_is_refused():
-    """A metric pose whose optical axis points more than 60° above the horizon is refused (a photo of a landmark
+    """A metric pose whose optical axis points more than 60° (the default max_elevation_deg) above the horizon is refused (a photo of a landmark
     is not taken looking at the sky: such a pose is a PnP solution through the wrong side of the points); up to
     that bound it is kept."""
     cfg = RegisterConfig()
@@ -220,7 +220,7 @@ def test_a_pose_looking_at_the_sky_is_refused():
         e = np.radians(elevation_deg)
         pose = _look(centre, centre + 10 * np.array([0.0, np.cos(e), np.sin(e)]))
         rec = _rec(qvec_wxyz=pose.qvec_wxyz.tolist(), tvec=pose.translation.tolist())
-        reasons = acceptance(rec, cfg, metric=True, ground_z=0.0)
+        reasons = acceptance(Registration(**rec), cfg, metric=True, ground_z=0.0)
         if refused:
             assert len(reasons) == 1 and "above the horizon" in reasons[0], (elevation_deg, reasons)
         else:
