@@ -17,7 +17,7 @@ from histscene import __version__
 COMMAND_MODULES: dict[str, str] = {
     "build": "histscene.build.commands",  # build, scenes
     "sources": "histscene.sources.commands",  # manifests, dataset-card
-    "features": "histscene.features.commands",  # filter-targets, embed
+    "features": "histscene.features.commands",  # filter-targets, embed; weights NAME (backbones)
     "validation": "histscene.review.commands",  # validate-poses, review, table3
     "neural": "histscene.neural.commands",  # neural, render
     "evaluation": "histscene.evaluation.commands",  # eval, leaderboard, convert
@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"histscene {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = []
     for module_name in COMMAND_MODULES.values():
         try:
             module = importlib.import_module(module_name)
@@ -45,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+        modules.append(module)
+    for module in modules:  # a group may add arguments to another group's verbs (features -> `weights NAME`)
+        if hasattr(module, "extend"):
+            module.extend(sub)
     return parser
 
 

@@ -4,7 +4,9 @@ Short side -> 256 px (bicubic), centre crop 224 px, ImageNet normalisation; the 
 normalised patch tokens without the CLS (or register) tokens: (B, 16, 16, 384) float32.
 
 Weights come from, in order: an explicit checkpoint path (argument, else ``$HISTSCENE_DINOV2_CHECKPOINT``;
-timm or original facebookresearch layout, .pth or .safetensors), else timm's Hugging Face hub cache /
+timm or original facebookresearch layout, .pth or .safetensors), else the published
+``dinov2_vits14_pretrain.pth`` in ``$HISTSCENE_BACKBONE_WEIGHTS`` or torch's hub cache (where
+``histscene weights dinov2`` puts it; its SHA-256 is checked on every load), else timm's Hugging Face hub cache /
 download. timm is used rather than torch.hub because torch.hub needs the network for the model code itself.
 """
 
@@ -60,6 +62,7 @@ class Dinov2PatchEncoder:
         offline: bool | None = None,  # only the local hub cache; None: $HISTSCENE_OFFLINE
         cache_dir: str | None = None,  # hub cache folder; None: the library's default
         random_init: bool = False,  # benchmarks only: the real architecture without weights
+        verify_sha256: bool = True,  # the published .pth found in a weights folder must have its published SHA-256
     ) -> None:
         import timm
         import torch
@@ -72,13 +75,26 @@ class Dinov2PatchEncoder:
             self.weights = "random-init"
         else:
             offline = env_flag(OFFLINE_ENV) if offline is None else offline
-            path = Path(checkpoint) if checkpoint else self._hub_weights(model_name, hub_tag, offline, cache_dir)
+            # the published file is ViT-S/14's; another model_name reads only its own checkpoint or hub files
+            vits = model_name == "vit_small_patch14_dinov2"
+            published = None if checkpoint or not vits else self._published_file(verify_sha256)
+            if checkpoint:
+                path = Path(checkpoint)
+            elif published is not None:
+                path = published.path
+            else:
+                path = self._hub_weights(model_name, hub_tag, offline, cache_dir)
             if not path.is_file():
                 raise FileNotFoundError(
                     f"DINOv2 checkpoint {path} does not exist (from config or ${DINOV2_CHECKPOINT_ENV})"
                 )
             self._load(model, path)
-            self.weights = f"file {file_identity(path)}" if checkpoint else f"{hub_tag} ({file_identity(path)})"
+            if checkpoint:
+                self.weights = f"file {file_identity(path)}"
+            elif published is not None:
+                self.weights = f"{path.name} sha256 {published.sha256} ({published.source})"
+            else:
+                self.weights = f"{hub_tag} ({file_identity(path)})"
         self.model = model.eval()
         patch = model.patch_embed.patch_size[0]
         if crop % patch:
@@ -87,11 +103,24 @@ class Dinov2PatchEncoder:
         self.dim = int(model.embed_dim)
 
     @staticmethod
+    def _published_file(verify_sha256: bool):
+        """The published facebookresearch file in a weights folder, checked (ResolvedWeights), or None."""
+        from histscene.features.weights import resolve_weights
+
+        try:
+            return resolve_weights("dinov2", require_published=verify_sha256)
+        except WeightsUnavailable:
+            return None
+
+    @staticmethod
     def _hub_weights(model_name: str, hub_tag: str, offline: bool, cache_dir: str | None) -> Path:
         from huggingface_hub import hf_hub_download
 
         repo = f"timm/{model_name}.{hub_tag}"
-        hint = f"set ${DINOV2_CHECKPOINT_ENV} or the config's checkpoint to a local file"
+        hint = (
+            f"run `histscene weights dinov2` once, or set ${DINOV2_CHECKPOINT_ENV} or the config's checkpoint to a "
+            "local file"
+        )
         try:  # the local hub cache first: no network needed
             return Path(hf_hub_download(repo, "model.safetensors", cache_dir=cache_dir, local_files_only=True))
         except Exception:  # not cached

@@ -13,7 +13,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, kw_only=True)
 class EmbedderEntry:
-    kind: str  # "global" (one vector per image) or "patch" (16 x 16 token grid)
+    kind: str  # "global" (one vector per image) or "patch" (a grid x grid x C token grid, the localiser's input)
     factory: str  # "module:Class", imported only when used (torch, open_clip and timm are heavy)
     fallback: str | None = None  # the registry key used, with a warning, when weights are unavailable
     checkpoint_env: str | None = None  # environment variable naming a local checkpoint
@@ -50,7 +50,41 @@ EMBEDDERS: dict[str, EmbedderEntry] = {
         factory="histscene.features.classical:ClassicalPatchEncoder",
         summary="DAISY on the DINOv2 patch grid (offline, no weights), 16x16x256",
     ),
+    # offline candidates whose published weights ship in wheels (histscene/features/dense.py); no fallback: asking
+    # for one of them and silently getting another backbone would mislabel a comparison
+    "aliked": EmbedderEntry(
+        kind="patch",
+        factory="histscene.features.dense:AlikedBackbone",
+        summary="ALIKED-n16 dense descriptor map (kornia), area-pooled, 16x16x128",
+    ),
+    "disk": EmbedderEntry(
+        kind="patch",
+        factory="histscene.features.dense:DiskBackbone",
+        summary="DISK dense descriptor map (kornia), area-pooled, 16x16x128",
+    ),
+    "xfeat": EmbedderEntry(
+        kind="patch",
+        factory="histscene.features.dense:XfeatBackbone",
+        summary="XFeat 1/8-resolution descriptor map (kornia), area-pooled, 16x16x64",
+    ),
+    "efficientnet-lite0": EmbedderEntry(
+        kind="patch",
+        factory="histscene.features.dense:EfficientNetLite0Backbone",
+        summary="EfficientNet-Lite0 ImageNet features, last stage at 512 px input, 16x16x320",
+    ),
+    "mobilenetv2": EmbedderEntry(
+        kind="patch",
+        factory="histscene.features.dense:MobileNetV2Backbone",
+        summary="MobileNetV2 ImageNet features, last inverted residual at 512 px input, 16x16x320",
+    ),
 }
+
+DEFAULT_BACKBONE = "dinov2"  # the paper's backbone; falls back to classical-patch where its weights are missing
+
+
+def backbones() -> list[str]:
+    """Registry keys of the token-grid backbones (kind "patch"), the default first."""
+    return [DEFAULT_BACKBONE] + [k for k, e in EMBEDDERS.items() if e.kind == "patch" and k != DEFAULT_BACKBONE]
 
 
 @dataclass(kw_only=True)
