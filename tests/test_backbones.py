@@ -251,12 +251,10 @@ def test_token_cache_names_its_backbone_and_refuses_another(tmp_path):
     with pytest.raises(ValueError, match="no tokens for image 'im9'"):
         read_token_cache(folder, backbone="xfeat", image_ids=["im0", "im9"])
     # a folder whose header was made by another backbone is never reused for writing either
-    other = load_embedder("classical-patch").embedder
     meta = folder / "meta.json"
     meta.write_text(meta.read_text().replace('"xfeat"', '"classical-patch"'))
     with pytest.raises(CacheMismatch, match="made by backbone 'classical-patch', not 'xfeat'"):
         FeatureCache(tmp_path / "cache", b)
-    assert other.name == "classical-patch"
 
 
 def test_token_cache_refuses_a_grid_of_another_shape(tmp_path):
