@@ -4,7 +4,8 @@
 
 Trains ``--steps`` steps of the preset on SYNTHETIC token grids of the given shape (40 historic, 80 target grids,
 seeded Gaussian: the compute of a step does not depend on the values) and reports seconds per step and the
-extrapolated wall time of the preset's full run. Timing only, no quality figure. Writes
+extrapolated wall time of the preset's full run, and the process CPU time per step (what an unshared
+machine would need: on the shared CPU the wall time is dominated by other jobs). Timing only, no quality figure. Writes
 benchmark/results/token_cyclegan_<preset>_<H>x<W>x<C>.json.
 """
 
@@ -40,9 +41,9 @@ def main() -> None:
     hist = rng.standard_normal((40, *args.shape)).astype(np.float32)
     targ = rng.standard_normal((80, *args.shape)).astype(np.float32)
     load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model = train_token_cyclegan(hist, targ, scene="synthetic", backbone="synthetic", config=cfg)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     per_step = wall / args.steps
     shape = "x".join(str(v) for v in args.shape)
     results = {
@@ -51,8 +52,11 @@ def main() -> None:
         "grid_shape_HWC": args.shape,
         "timed_steps": args.steps,
         "seconds_per_step": round(per_step, 4),
+        # CPU time of this process (all its threads): what an unshared machine would need, roughly
+        "cpu_seconds_per_step": round(cpu / args.steps, 4),
         "preset_steps": full.steps,
         "extrapolated_preset_minutes": round(per_step * full.steps / 60, 1),
+        "extrapolated_preset_cpu_minutes": round(cpu / args.steps * full.steps / 60, 1),
         "device": str(next(model.g_hm.parameters()).device),
         "parameters": {k: sum(p.numel() for p in getattr(model, k).parameters()) for k in ("g_hm", "d_m")},
         "machine": {

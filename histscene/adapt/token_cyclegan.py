@@ -75,8 +75,17 @@ PRESETS: dict[str, TokenCycleGanConfig] = {
         save_every=10,
         log_every=10,
     ),  # fmt: skip
-    # minutes on 2 CPU cores (the 16 x 16 grid is small: the convolutions are cheap; measure with the benchmark)
-    "cpu": TokenCycleGanConfig(name="cpu", width=128, levels=2, disc_width=64, steps=2000, batch_size=8),
+    # minutes on 2 CPU cores: width 128 / batch 8 measured > 9 s per step on the shared CPU (hours for a run);
+    # this scale is timed by benchmark/bench_token_cyclegan.py (docs/ADAPTATION.md)
+    "cpu": TokenCycleGanConfig(
+        name="cpu",
+        width=32,
+        levels=2,
+        disc_width=32,
+        disc_layers=2,
+        steps=1500,
+        batch_size=4,
+    ),  # fmt: skip
     # a GPU: wider, deeper and longer
     "full": TokenCycleGanConfig(
         name="full",
@@ -112,11 +121,11 @@ def _torch():
     return torch
 
 
-def _block(c_in: int, c_out: int, *, stride: int = 1):
+def _block(c_in: int, c_out: int, *, stride: int = 1, kernel: int | None = None):
     nn = _torch().nn
-    k = 4 if stride == 2 else 3
+    k = kernel or (4 if stride == 2 else 3)
     return nn.Sequential(
-        nn.Conv2d(c_in, c_out, k, stride=stride, padding=1),
+        nn.Conv2d(c_in, c_out, k, stride=stride, padding=(k - 1) // 2 if stride == 1 else 1),
         nn.InstanceNorm2d(c_out, affine=True),
         nn.LeakyReLU(0.2, inplace=True),
     )
@@ -125,7 +134,8 @@ def _block(c_in: int, c_out: int, *, stride: int = 1):
 def make_generator(channels: int, *, width: int, levels: int):
     """U-Net on a token grid: (B, C, H, W) -> (B, C, H, W), a correction added to the input.
 
-    Level k works at H / 2^k with width * 2^k channels; skips concatenate encoder features into the decoder.
+    A 1 x 1 projection C -> width, then level k works at H / 2^k with width * 2^k channels (3 x 3 blocks, 4 x 4
+    stride-2 downsampling, transposed-conv upsampling); skips concatenate encoder features into the decoder.
     """
     nn = _torch().nn
 
@@ -133,7 +143,8 @@ def make_generator(channels: int, *, width: int, levels: int):
         def __init__(self) -> None:
             super().__init__()
             self.levels = levels
-            self.inp = _block(channels, width)
+            # token-wise 1 x 1 projection first: a 3 x 3 conv from C = 384 would cost most of the network
+            self.inp = _block(channels, width, kernel=1)
             self.down = nn.ModuleList(
                 _block(width * 2**k, width * 2 ** (k + 1), stride=2) for k in range(levels)
             )  # fmt: skip
@@ -404,10 +415,15 @@ def train_token_cyclegan(
     threads = torch.get_num_threads()
     if config.cpu_threads and dev.type == "cpu":
         torch.set_num_threads(config.cpu_threads)
+    # denormal floats (tiny Adam moments and activations) made CPU steps several times slower (measured 8.8 vs
+    # 1.9 CPU s per cpu-preset step); flushing them to zero changes results far below the losses' precision
+    flushed = dev.type == "cpu" and torch.set_flush_denormal(True)
     try:
         _loop(model, opt, config, h_all, m_all, checkpoint, min(config.steps, until or config.steps))
     finally:
         torch.set_num_threads(threads)
+        if flushed:
+            torch.set_flush_denormal(False)
     for key in ("g_hm", "g_mh", "d_m", "d_h"):
         getattr(model, key).eval()
     return model
