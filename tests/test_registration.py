@@ -211,9 +211,9 @@ def test_a_registration_record_round_trips_through_its_json_and_refuses_unknown_
 
 
 def test_a_pose_looking_at_the_sky_is_refused():
-    """A metric pose whose optical axis points more than 60° (the default max_elevation_deg) above the horizon is refused (a photo of a landmark
-    is not taken looking at the sky: such a pose is a PnP solution through the wrong side of the points); up to
-    that bound it is kept."""
+    """A metric pose whose optical axis points more than 60° (the default max_elevation_deg) above the horizon
+    is refused (a photo of a landmark is not taken looking at the sky: such a pose is a PnP solution through the
+    wrong side of the points); up to that bound it is kept."""
     cfg = RegisterConfig()
     centre = np.array([0.0, 0, 1.6])
     for elevation_deg, refused in ((0, False), (59, False), (61, True), (80, True)):
