@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.layout import atomic_path
 
 log = logging.getLogger(__name__)
@@ -107,11 +108,11 @@ PRESETS: dict[str, TokenCycleGanConfig] = {
 def get_preset(name: str) -> TokenCycleGanConfig:
     """A copy of a named preset (``tiny``, ``cpu``, ``full``)."""
     if name not in PRESETS:
-        raise ValueError(f"unknown token CycleGAN preset {name!r}; known: {', '.join(PRESETS)}")
+        raise HistsceneError(f"unknown token CycleGAN preset {name!r}; known: {', '.join(PRESETS)}")
     return dataclasses.replace(PRESETS[name])
 
 
-class AdaptCheckpointMismatch(ValueError):
+class AdaptCheckpointMismatch(HistsceneError):
     """A CycleGAN checkpoint made for another scene, backbone or grid shape; the message names both."""
 
 
@@ -219,7 +220,7 @@ def _networks(cfg: TokenCycleGanConfig, channels: int, grid: tuple[int, int]):
     torch = _torch()
     for side in grid:
         if side % (2**cfg.levels) or side % (2**cfg.disc_layers):
-            raise ValueError(
+            raise HistsceneError(
                 f"token grid {grid[0]}x{grid[1]} is not divisible by 2^levels = {2**cfg.levels} and "
                 f"2^disc_layers = {2**cfg.disc_layers} (config {cfg.name})"
             )
@@ -370,16 +371,16 @@ def train_token_cyclegan(
     torch = _torch()
     historic, targets = np.asarray(historic, np.float32), np.asarray(targets, np.float32)
     if historic.ndim != 4 or targets.ndim != 4 or historic.shape[1:] != targets.shape[1:]:
-        raise ValueError(
+        raise HistsceneError(
             f"token grids must be (N, H, W, C) of one shape: historic {historic.shape}, targets {targets.shape}"
         )
     if len(historic) < config.min_historic:
-        raise ValueError(
+        raise HistsceneError(
             f"the token CycleGAN needs at least {config.min_historic} historic training images (preset "
             f"{config.name!r}), got {len(historic)} for scene {scene!r}; add historic photos or use a smaller preset"
         )
     if len(targets) < config.min_targets:
-        raise ValueError(
+        raise HistsceneError(
             f"the token CycleGAN needs at least {config.min_targets} selected contemporary targets (preset "
             f"{config.name!r}), got {len(targets)} for scene {scene!r}"
         )

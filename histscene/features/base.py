@@ -50,14 +50,14 @@ def host_reachable(host: str, *, port: int = 443, timeout: float = 3.0) -> bool:
     return _REACHABLE[host]
 
 
-class WeightsUnavailable(RuntimeError):
+class WeightsUnavailable(HistsceneError, RuntimeError):
     """The weights of a learned embedder cannot be found (offline, not cached, no checkpoint given).
 
     This is the only error that lets an embedder fall back to its classical substitute.
     """
 
 
-class CheckpointMismatch(ValueError):
+class CheckpointMismatch(HistsceneError):
     """A checkpoint file whose tensors do not fit the requested architecture; the message names both."""
 
 

@@ -41,7 +41,7 @@ def read_cache_header(folder: str | Path) -> dict:
         raise FileNotFoundError(f"{path}: no cache header; {folder} is not a feature cache folder")
     meta = read_json(path)
     if not isinstance(meta, dict) or not isinstance(meta.get("embedder"), str):
-        raise ValueError(f"{path}: field 'embedder' (the backbone that made the cache) is missing")
+        raise HistsceneError(f"{path}: field 'embedder' (the backbone that made the cache) is missing")
     return meta
 
 
@@ -131,14 +131,16 @@ def read_token_cache(folder: str | Path, *, backbone: str, image_ids: list[str] 
     arrays, shape = [], None
     for image_id in ids:
         if image_id not in index:
-            raise ValueError(f"{folder / 'index.json'}: no tokens for image {image_id!r}; run histscene embed first")
+            raise HistsceneError(
+                f"{folder / 'index.json'}: no tokens for image {image_id!r}; run histscene embed first"
+            )
         path = folder / index[image_id]["file"]
         try:
             arr = np.load(path)
         except (OSError, ValueError) as err:
-            raise ValueError(f"{path}: unreadable token array ({err})") from err
+            raise HistsceneError(f"{path}: unreadable token array ({err})") from err
         if arr.ndim != 3 or (shape is not None and arr.shape != shape):
-            raise ValueError(f"{path}: token grid of shape {arr.shape}, expected {shape or '(H, W, C)'}")
+            raise HistsceneError(f"{path}: token grid of shape {arr.shape}, expected {shape or '(H, W, C)'}")
         shape = arr.shape
         arrays.append(arr.astype(np.float32))
     tokens = np.stack(arrays) if arrays else np.zeros((0, 0, 0, 0), np.float32)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.features.base import l2_normalise, resize_short_center_crop, to_grey
 
 
@@ -192,7 +193,7 @@ class ClassicalPatchEncoder:
         self._rings, self._hists, self._orients = 2, 8, 8  # DAISY layout: (2 * 8 + 1) * 8 = 136 values
         raw = len(self.radii) * (self._rings * self._hists + 1) * self._orients
         if dim > raw:
-            raise ValueError(f"classical-patch dim {dim} exceeds the raw DAISY width {raw}")
+            raise HistsceneError(f"classical-patch dim {dim} exceeds the raw DAISY width {raw}")
         q, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((raw, raw)))
         self._proj = q[:, :dim].astype(np.float32)
         self.dim = dim

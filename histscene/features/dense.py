@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from histscene.errors import HistsceneError
 from histscene.features.base import CheckpointMismatch, resize_short_center_crop
 from histscene.features.weights import ResolvedWeights, resolve_weights
 
@@ -197,7 +198,7 @@ class DiskBackbone(DenseBackbone):
 
     def dense(self, x):
         if x.shape[-1] % 16:
-            raise ValueError(f"disk: input_px {x.shape[-1]} must be a multiple of 16 (its U-Net halves 4 times)")
+            raise HistsceneError(f"disk: input_px {x.shape[-1]} must be a multiple of 16 (its U-Net halves 4 times)")
         return self.net.heatmap_and_dense_descriptors(x)[1]
 
 
@@ -216,7 +217,7 @@ class XfeatBackbone(DenseBackbone):
 
     def dense(self, x):
         if x.shape[-1] % 8:
-            raise ValueError(f"xfeat: input_px {x.shape[-1]} must be a multiple of 8")
+            raise HistsceneError(f"xfeat: input_px {x.shape[-1]} must be a multiple of 8")
         return self.net(x)[0]  # the network averages the channels and instance-normalises itself
 
 
