@@ -1,10 +1,14 @@
 """Benchmark the neural scene: held-out PSNR vs training minutes, peak memory, render time, ray-cache checks.
 
-Scene: ``--scene synthetic`` (histscene.neural.synthetic, exact geometry) or a built scene folder name with an
-ENU model (``--root``); on the demo the truth geometry in ``layout.truth_scene`` is used for the checks.
-Writes ``benchmark/results/neural_<scene>_<preset>.json`` and a PSNR-vs-minutes plot beside it.
+Scene: ``--scene synthetic`` (histscene.neural.synthetic, exact geometry) or a demo scene (``demo``,
+``demo-tiny``), which is built first by the real ``histscene build`` pipeline under ``--root`` (SfM model,
+GPS alignment; stages already done are skipped) so the neural scene is measured as a user gets it;
+``--truth-cameras`` instead writes the demo's exact cameras as the ENU model (the neural scene apart from SfM
+error). On the demo the truth geometry in ``layout.truth_scene`` is used for the checks. Writes
+``benchmark/results/neural_<scene>_<preset>.json`` and a PSNR-vs-minutes plot beside it.
 
     nice -n 10 python benchmark/bench_neural.py --scene synthetic --preset cpu
+    nice -n 10 python benchmark/bench_neural.py --scene demo --preset cpu --root /tmp/hs-neural-build
 """
 
 from __future__ import annotations
@@ -120,7 +124,8 @@ def write_demo_truth_model(layout: SceneLayout, preset: str, num_points: int = 3
         rigid = pycolmap.Rigid3d(
             pycolmap.Rotation3d(quat_wxyz_to_matrix([t.qw, t.qx, t.qy, t.qz])), np.array([t.tx, t.ty, t.tz])
         )
-        rec.add_image_with_trivial_frame(pycolmap.Image(image_id=i, name=Path(row.path).name, camera_id=i), rigid)
+        # model image names are paths relative to the scene folder, as the reconstruct stage writes them
+        rec.add_image_with_trivial_frame(pycolmap.Image(image_id=i, name=row.path, camera_id=i), rigid)
     # SfM-like sparse points: random pixels of every camera back-projected with the true depth, kept within
     # 60 m of the camera (far texture rarely triangulates)
     from histscene.demo.render import render_view
@@ -164,6 +169,11 @@ def main() -> None:
         help="override a preset field (VALUE as JSON, else a string), e.g. --set space=contracted",
     )
     ap.add_argument("--tag", help="suffix of the results files (an A/B run beside the preset's own)")
+    ap.add_argument(
+        "--truth-cameras",
+        action="store_true",
+        help="demo: the exact cameras as the ENU model instead of a real `histscene build` (no SfM error)",
+    )
     args = ap.parse_args()
     cfg = get_preset(args.preset)
     for item in args.set:
@@ -181,14 +191,28 @@ def main() -> None:
             alpha_mask_steps=tuple(s for s in cfg.alpha_mask_steps if s < args.steps),
         )
     layout = SceneLayout.of(args.scene, args.root)
+    build_s = None
     if args.reuse:
         pass
     elif args.scene == "synthetic":
         from histscene.neural import synthetic
 
         synthetic.write_scene(layout, num_images=args.images, width=320, height=240, num_points=800)
-    elif args.scene.startswith("demo"):
+    elif args.scene.startswith("demo") and args.truth_cameras:
         write_demo_truth_model(layout, "tiny" if args.scene == "demo-tiny" else "default")
+    elif args.scene.startswith("demo"):
+        from histscene.build.run import build_scene
+
+        t0 = time.perf_counter()
+        build_scene(args.scene, root=args.root)  # what `histscene build <scene> --root <root>` runs
+        build_s = time.perf_counter() - t0
+    model_from = (
+        "synthetic exact cameras"
+        if args.scene == "synthetic"
+        else "demo exact cameras (--truth-cameras)"
+        if args.truth_cameras
+        else "histscene build (SfM + GPS alignment)"
+    )
     load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     summary = build_neural_scene(layout, cfg, overwrite=not args.reuse, progress=False)
@@ -225,6 +249,13 @@ def main() -> None:
         # True: the training figures (and the peak RSS) come from an earlier run's checkpoint
         "reused_checkpoint": summary.get("status") == "skipped",
         "scene": args.scene,
+        "enu_model_from": model_from,  # where the neural scene's cameras came from
+        # wall time of this run's `histscene build` (stages done before are skipped: see the stage markers)
+        "build_wall_s": build_s,
+        "build_stage_seconds": {
+            m.name.removesuffix(".done.json"): json.loads(m.read_text()).get("seconds")
+            for m in sorted(layout.stages_dir.glob("*.done.json"))
+        },
         "preset": args.preset,
         "steps": cfg.steps,
         "machine": f"{platform.machine()} {platform.processor()}, {os.cpu_count()} CPU cores, load average "

@@ -25,7 +25,7 @@ from histscene.neural.config import TensorfConfig
 class View:
     """One contemporary image at training resolution."""
 
-    name: str  # image name in the SfM model (= file name under images/contemporary)
+    name: str  # image name in the SfM model: the image's path relative to the scene folder (manifest ``path``)
     index: int  # position in the sorted list of model images (the appearance-code index)
     pose: Pose  # cam_from_world, ENU, OpenCV axes
     rgb: np.ndarray  # (H, W, 3) float32 in [0, 1]
@@ -225,6 +225,12 @@ def pinhole_dirs(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return pix @ np.linalg.inv(K).T
 
 
+def model_image_path(layout: SceneLayout, name: str) -> Path:
+    """The file of SfM model image ``name``: model image names are the manifest's ``path`` column, i.e. paths
+    relative to the scene folder (``images/contemporary/<image id>.jpg``, docs/CONTRACTS.md)."""
+    return layout.abs(name)
+
+
 def _load_view(image, camera, index: int, path: Path, max_size: int) -> View:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
@@ -261,16 +267,16 @@ def load_scene(layout: SceneLayout, cfg: TensorfConfig) -> SceneData:
     box_min, box_max = scene_box(points, cfg, where, *camera_axes(images))
     if len(images) < 2:
         raise ValueError(f"{where}: {len(images)} posed image(s); the neural scene needs at least 2")
-    folder = layout.images_dir("contemporary")
-    missing = [im.name for im in images if not (folder / im.name).exists()]
+    missing = [im.name for im in images if not model_image_path(layout, im.name).exists()]
     if missing:
         raise FileNotFoundError(
-            f"{folder}: {len(missing)} image(s) of the SfM model are missing, e.g. {', '.join(missing[:3])}"
+            f"{layout.dir}: {len(missing)} image(s) of the SfM model {where} are missing, e.g. "
+            f"{', '.join(missing[:3])} (model image names are paths relative to the scene folder)"
         )
     h = hashlib.sha256()
     views = []
     for i, im in enumerate(images):
-        view = _load_view(im, rec.cameras[im.camera_id], i, folder / im.name, cfg.max_image_size)
+        view = _load_view(im, rec.cameras[im.camera_id], i, model_image_path(layout, im.name), cfg.max_image_size)
         views.append(view)
         h.update(im.name.encode())
         h.update(np.round(view.pose.matrix(), 4).tobytes())

@@ -166,7 +166,9 @@ def write_scene(
         with atomic_path(folder / name) as tmp:
             cv2.imwrite(str(tmp), cv2.cvtColor((rgb * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
         rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(pose.rotation), pose.translation)
-        rec.add_image_with_trivial_frame(pycolmap.Image(image_id=i, name=name, camera_id=1), rigid)
+        # model image names are paths relative to the scene folder, as the build's reconstruct stage writes them
+        image = pycolmap.Image(image_id=i, name=layout.rel(folder / name), camera_id=1)
+        rec.add_image_with_trivial_frame(image, rigid)
     for x in surface_points(num_points, seed):
         rec.add_point3D(x, pycolmap.Track(), np.array([128, 128, 128], np.uint8))
     layout.enu_model_dir.mkdir(parents=True, exist_ok=True)
