@@ -237,6 +237,11 @@ class SceneLayout:
     def ray_cache(self) -> Path:
         return self.neural_dir / "rays.npz"
 
+    # --- the ray-query localiser (histscene.localise)
+    def localiser_checkpoint(self, backbone: str, preset: str) -> Path:
+        """The localiser trained on this scene's contemporary frames with patch backbone ``backbone``."""
+        return self.dir / "localiser" / f"{backbone}-{preset}.pt"
+
     # --- splits, ground truth, stats, audit
     @property
     def splits(self) -> Path:
