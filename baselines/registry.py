@@ -26,7 +26,9 @@ log = logging.getLogger("baselines")
 BASELINES: dict[str, str] = {
     "retrieval": "baselines.retrieval:predict",  # pose of the most similar contemporary image (global descriptor)
     "sift_pnp": "baselines.sift_pnp:predict",  # SIFT matches to the sparse model + PnP-RANSAC
+    "no_adaptation": "baselines.no_adaptation:predict",  # ray-query localiser on the historic tokens as they are
 }
+NEEDS_NEURAL_SCENE = {"no_adaptation"}  # run `histscene neural <scene>` before these
 
 
 @dataclass(kw_only=True)

@@ -9,7 +9,7 @@ import pandas as pd
 import pycolmap
 import pytest
 
-from baselines.registry import BASELINES, run_baseline
+from baselines.registry import BASELINES, NEEDS_NEURAL_SCENE, run_baseline
 from histscene.build import register as register_stage
 from histscene.build.pipeline import STAGES, build
 from histscene.build.run import build_scene
@@ -57,7 +57,7 @@ def test_every_stage_finished_and_outputs_agree(tiny):
     assert stats["test"] + stats["train"] == stats["historic"] == 8
 
 
-@pytest.mark.parametrize("name", sorted(BASELINES))
+@pytest.mark.parametrize("name", sorted(set(BASELINES) - NEEDS_NEURAL_SCENE))  # this build has no neural scene
 def test_every_baseline_is_scored(tiny, name, tmp_path):
     pred = run_baseline(name, tiny, out=tmp_path / f"{name}.json")
     summary = evaluate(pred, root=tiny.dir.parent, out_dir=tmp_path / "eval")
