@@ -27,10 +27,12 @@ log = logging.getLogger("baselines")
 BASELINES: dict[str, str] = {
     "retrieval": "baselines.retrieval:predict",  # pose of the most similar contemporary image (global descriptor)
     "sift_pnp": "baselines.sift_pnp:predict",  # SIFT matches to the sparse model + PnP-RANSAC
+    "no_adaptation": "baselines.no_adaptation:predict",  # ray-query localiser on the historic tokens as they are
 }
 # baselines that ARE the ground-truth pipeline (the build's registration): their predictions carry metadata
 # "ground_truth_pipeline": true, and the evaluator marks their score on that pipeline's own truth circular
 GROUND_TRUTH_PIPELINE: frozenset[str] = frozenset({"sift_pnp"})
+NEEDS_NEURAL_SCENE = {"no_adaptation"}  # run `histscene neural <scene>` before these
 
 
 @dataclass(kw_only=True)
