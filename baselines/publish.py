@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from baselines.registry import BASELINES, run_baseline
+from baselines.registry import BASELINES, NEEDS_NEURAL_SCENE, run_baseline
 from histscene.layout import SceneLayout
 
 log = logging.getLogger("baselines.publish")
@@ -26,14 +26,18 @@ def publish(
     split: str = "test",
     truth: str = "auto",
 ) -> dict:
-    """Run ``names`` (default: every baseline) on the scene and build the leaderboard in ``out_dir``.
+    """Run ``names`` (default: every baseline the scene has the inputs for) and build the leaderboard in ``out_dir``.
 
     truth: which truth scores them ("auto": the exact truth where the scene has one, i.e. on the demo).
     """
     from histscene.evaluation import evaluate
     from histscene.evaluation.leaderboard import build_leaderboard
 
-    names = list(names or BASELINES)
+    if names is None:  # every baseline the scene can run; one that needs a neural scene waits for it
+        names = [n for n in BASELINES if n not in NEEDS_NEURAL_SCENE or layout.ray_cache.is_file()]
+        for n in sorted(set(BASELINES) - set(names)):
+            log.warning(f"publish: {n} skipped: {layout.name} has no ray cache (run `histscene neural {layout.name}`)")
+    names = list(names)
     out_dir = Path(out_dir)
     summaries = []
     for name in names:
