@@ -3,7 +3,7 @@
     histscene build demo --root ROOT                       # or: python benchmark/bench_build.py --keep ROOT
     python benchmark/bench_leaderboard.py --root ROOT
 
-runs ``histscene baseline publish demo --split test-exact --out leaderboards`` (every classical baseline scored
+runs ``histscene baseline publish demo --split test --out leaderboards`` (every classical baseline scored
 against the exact demo poses) and ``histscene table3 demo --out leaderboards``, then writes
 benchmark/results/leaderboard_demo.json (per baseline: queries, localised, MTE in metres, MAE in degrees) and
 benchmark/results/table3_demo.json (Table 3's row: the diagnostics' means, modern vs historic). The README's
@@ -48,6 +48,8 @@ def leaderboard_figures(out: Path, scene: str) -> dict:
             "median_ae_deg": sc["median_ae_deg"],
             "translation_units": sc["translation_units"],
             "dataset_version": sc["dataset_version"],
+            "truth": sc["truth"],  # exact (the demo's true poses) or pipeline (the build's registration)
+            "circular": sc["circular"],  # the ground-truth pipeline scored on its own truth
             "summary": str(path.resolve().relative_to(REPO) if path.resolve().is_relative_to(REPO) else path),
         }
     return methods
@@ -59,7 +61,7 @@ def main() -> None:
     ap.add_argument("--scene", default="demo")
     ap.add_argument("--out", type=Path, default=REPO / "leaderboards", help="leaderboard folder")
     args = ap.parse_args()
-    root, split = str(args.root), "test-exact"
+    root, split = str(args.root), "test"
     load_before = os.getloadavg()[0]  # as given: the summaries record the ground truth's path
     publish_s = histscene("baseline", "publish", args.scene, "--root", root, "--split", split, "--out", str(args.out))
     histscene("table3", args.scene, "--root", root, "--out", str(args.out))

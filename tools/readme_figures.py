@@ -177,6 +177,8 @@ def leaderboard(results: Path) -> str:
     methods = b["methods"]
     best_mte = min(v["mte_m"] for v in methods.values())
     best_mae = min(v["mae_deg"] for v in methods.values())
+    if any(v.get("truth", "exact") != "exact" or v.get("circular") for v in methods.values()):
+        raise ValueError("leaderboard_demo.json: the README's table is the exact-truth one; rerun bench_leaderboard.py")
     queries = {v["queries"] for v in methods.values()}
     rows = []
     for name, v in sorted(methods.items()):
@@ -251,32 +253,42 @@ ViT-B/32 {tp["clip"]["images_per_s"]:.1f} images/s, DINOv2 ViT-S/14
 def evaluator(results: Path) -> str:
     """Scoring throughput of the evaluator (eval_throughput.json, from bench_eval.py)."""
     e = _load(results, "eval_throughput.json")
+    end = e["end_to_end"]
+    load = end["load_average_1min"]
     return (
         f"**Evaluator** (`benchmark/bench_eval.py`, `eval_throughput.json`): {_kilo(e['vectorised']['queries_per_s'])} "
         f"queries/s vectorised vs {_kilo(e['python_loop']['queries_per_s'])} queries/s for a plain Python loop\n"
-        f"over the same predictions ({e['speedup_ratio']:.0f}×).\n"
+        f"over the same predictions ({e['speedup_ratio']:.0f}×). End to end (`histscene eval` in a fresh process: "
+        f"parse, validate, score, bootstrap, write), {end['queries']:,} queries take {end['seconds']:.1f} s "
+        f"({end['cpu_seconds']:.1f} s CPU) and {end['peak_rss_GiB']:.2f} GiB at peak (goal ≤ "
+        f"{end['goal']['seconds']:.0f} s, ≤ {end['goal']['peak_rss_GiB']:.0f} GiB; load average "
+        f"{load['before']:.1f} on {load['cores']} cores while measured).\n"
     )
 
 
 def neural(results: Path) -> str:
-    """The neural scene's `cpu` preset on the demo and on the synthetic scene (neural_*_cpu.json, bench_neural.py)."""
-    d = _load(results, "neural_demo_cpu.json")
+    """The neural scene's `cpu` preset on the demo, through a real build and on the exact cameras, and on the
+    synthetic scene (neural_*_cpu*.json, bench_neural.py)."""
+    d = _load(results, "neural_demo_cpu_real-build.json")
+    t = _load(results, "neural_demo_cpu.json")
     syn = _load(results, "neural_synthetic_cpu.json")
-    rc = d["ray_cache"]
+    rc, rt = d["ray_cache"], t["ray_cache"]
     within = 0.02 * rc["scene_extent_m"]
     return f"""\
-**Neural scene** (`benchmark/bench_neural.py`, `neural_demo_cpu.json`, [docs/NEURAL.md](docs/NEURAL.md)): on the \
-default demo the `{d["preset"]}`
-preset (a box around the landmark from where the cameras look; the square around it in a per-axis contracted
-grid, the sky as an env map; per-image colour gain, distortion loss) trains in {d["train_minutes"]:.1f} min to \
-{d["heldout_psnr_db"]:.1f} dB held-out
-PSNR (target 26 dB); its candidate-ray cache puts {_pct(rc["share_within_2pct_extent"])} of the points within \
-{within:.2f} m (2 % of the {rc["scene_extent_m"]:.1f} m monument) of a
-true surface (target ≥ 80 %), with a median normal error of {rc["median_normal_error_deg"]:.1f}° (target ≤ 20°; \
-{rc["median_normal_error_deg_elsewhere"]:.1f}° away from edges and
-corners). On a synthetic blocks scene an earlier `{syn["preset"]}` preset reached {syn["heldout_psnr_db"]:.1f} dB in \
-{syn["train_minutes"]:.1f} min (`neural_synthetic_cpu.json`, not
-re-run since).
+**Neural scene** (`benchmark/bench_neural.py`, `neural_demo_cpu_real-build.json`, [docs/NEURAL.md](docs/NEURAL.md)):
+on a freshly built default demo (`histscene build demo`, then the `{d["preset"]}` preset on the build's ENU model:
+a box around the landmark from where the cameras look; the square around it in a per-axis contracted grid, the sky
+as an env map; per-image colour gain, distortion loss) it trains in {d["train_minutes"]:.1f} min (machine shared while \
+measured) to {d["heldout_psnr_db"]:.1f} dB held-out PSNR;
+its candidate-ray cache puts {_pct(rc["share_within_2pct_extent"])} of the points within {within:.2f} m (2 % of the \
+{rc["scene_extent_m"]:.1f} m monument) of a true surface
+(target ≥ 80 %), with a median normal error of {rc["median_normal_error_deg"]:.1f}° (target ≤ 20°). With the \
+demo's exact cameras instead of the build's
+(`neural_demo_cpu.json`): {t["heldout_psnr_db"]:.1f} dB, {_pct(rt["share_within_2pct_extent"])} within \
+{0.02 * rt["scene_extent_m"]:.2f} m, median normal error {rt["median_normal_error_deg"]:.1f}°. \
+On a
+synthetic blocks scene an earlier `{syn["preset"]}` preset reached {syn["heldout_psnr_db"]:.1f} dB in \
+{syn["train_minutes"]:.1f} min (`neural_synthetic_cpu.json`, not re-run since).
 """
 
 
