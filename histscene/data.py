@@ -268,7 +268,7 @@ class Scene:
         ``reveal_test_poses``: fill the test queries' reference poses and intrinsics (for analysis only).
         Missing files are errors naming the file and the command that makes it.
         """
-        from histscene.neural.data import read_model
+        from histscene.io import load_model
 
         layout = SceneLayout.of(name, root)
         if not layout.dir.is_dir():
@@ -279,7 +279,7 @@ class Scene:
         historic = _read_manifest(layout, "historic")
         contemporary = _read_manifest(layout, "contemporary")
         test, gt = _test_queries(layout, historic, split, reveal_test_poses)
-        model = read_model(layout)
+        model = load_model(layout)
         test_ids = {q.image_id for q in test}
         return cls(
             name=layout.name,

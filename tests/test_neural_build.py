@@ -5,16 +5,17 @@ import json
 import numpy as np
 import pytest
 
+from histscene.io import load_model
 from histscene.neural import load_ray_cache, load_renderer
 from histscene.neural.config import get_preset
-from histscene.neural.data import load_scene, read_model
+from histscene.neural.data import load_scene
 
 pytestmark = pytest.mark.slow
 
 
 def test_build_then_neural_then_ray_cache(tiny_neural):
     layout = tiny_neural
-    rec = read_model(layout)
+    rec = load_model(layout)
     names = [im.name for im in rec.images.values() if im.has_pose]
     assert names and all(n.startswith("images/contemporary/") for n in names)  # the case that used to fail
     data = load_scene(layout, get_preset("tiny"))
