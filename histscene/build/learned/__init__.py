@@ -31,7 +31,7 @@ from histscene.build.learned.matcher import (
     verified_match,
 )
 from histscene.build.learned.weights import (
-    PUBLISHED_SHA256,
+    LEARNED_FILES,
     WEIGHT_FILES,
     WEIGHTS_ENV,
     WHEEL_MEMBERS,
@@ -42,7 +42,7 @@ from histscene.build.learned.weights import (
 )
 
 __all__ = [
-    "PUBLISHED_SHA256", "WEIGHTS_ENV", "WEIGHT_FILES", "WHEEL_MEMBERS", "ContemporaryFrames", "Features",
+    "LEARNED_FILES", "WEIGHTS_ENV", "WEIGHT_FILES", "WHEEL_MEMBERS", "ContemporaryFrames", "Features",
     "LearnedMatcher", "cached_features", "correspondences", "features_tag", "fetch_weights", "install_weights",
     "learned_database", "match_contemporary", "mutual_neighbours", "overlap_pairs", "triangulate", "verified_match",
     "weight_paths", "weights_dir",

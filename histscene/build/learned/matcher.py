@@ -9,9 +9,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from histscene.build.learned.weights import PUBLISHED_SHA256, WEIGHT_FILES, weight_paths
+from histscene.build.learned.weights import WEIGHT_FILES, published, weight_paths
 from histscene.build.matching import fundamental_inliers
 from histscene.config import RegisterConfig
+from histscene.features.base import CheckpointMismatch
 from histscene.io import read_rgb, sha256_file
 from histscene.layout import SceneLayout, atomic_path
 
@@ -47,12 +48,12 @@ class LearnedMatcher:
                 state = torch.load(paths[name], map_location="cpu", weights_only=True)
                 got = net.load_state_dict(state, strict=False)
             except Exception as exc:  # a truncated or foreign file
-                raise ValueError(f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint ({exc})") from exc
+                raise CheckpointMismatch(f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint ({exc})") from exc
             # every parameter must come from the file; only buffers derived from them may be absent
             derived = {n for n, _ in net.named_buffers()}
             missing = [k for k in got.missing_keys if k not in derived]
             if missing or got.unexpected_keys:
-                raise ValueError(
+                raise CheckpointMismatch(
                     f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint (missing {missing[:3]}, "
                     f"unexpected {list(got.unexpected_keys)[:3]})"
                 )
@@ -60,10 +61,10 @@ class LearnedMatcher:
         self.weights = {}
         for path in paths.values():
             digest = sha256_file(path)
-            published = PUBLISHED_SHA256.get(path.name) == digest
-            if not published:
+            is_published = published(path, digest)
+            if not is_published:
                 log.warning(f"{path}: not the published {path.name} (sha256 {digest[:12]}…); results say so")
-            self.weights[path.name] = {"path": str(path), "sha256": digest, "published": published}
+            self.weights[path.name] = {"path": str(path), "sha256": digest, "published": is_published}
 
     def extract(self, rgb: np.ndarray, max_side: int) -> Features:
         """ALIKED features of an RGB uint8 image, downscaled so that its long side is at most ``max_side``."""
