@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from histscene.errors import HistsceneError
+from histscene.neural.config import PRESETS as NEURAL_PRESETS
 
 
 class ConfigError(HistsceneError):
@@ -267,7 +268,12 @@ class FilterConfig:
 
 @dataclass(kw_only=True)
 class NeuralConfig:
-    preset: str = "cpu"  # tiny | cpu | full (see histscene.neural)
+    preset: str = "cpu"  # tiny | cpu | full: a key of histscene.neural.config.PRESETS (docs/NEURAL.md)
+
+    CHOICES: ClassVar[dict] = {"preset": tuple(NEURAL_PRESETS)}
+
+    def __post_init__(self) -> None:
+        check_choices(type(self), vars(self), "build.neural")
 
 
 @dataclass(kw_only=True)
@@ -296,6 +302,9 @@ class PrescreenConfig:
     max_reproj_error_px: float = 4.0  # when tracks exist: mean error of observed points (PnP gate is 8 px)
 
 
+# build.validate.renderer: "auto" or a key of histscene.render.RENDERERS (a test keeps the two in step; that
+# registry imports the layout, which imports this module)
+RENDERER_CHOICES = ("auto", "sparse", "neural")
 VALIDATION_TABLE_VERSION = 1  # bump when the diagnostics change meaning, so old rows are recomputed
 
 
@@ -309,6 +318,11 @@ class ValidateConfig:
     overlay_long_side: int = 960  # px of the reprojected-points overlay
     diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)
     prescreen: PrescreenConfig = field(default_factory=PrescreenConfig)
+
+    CHOICES: ClassVar[dict] = {"renderer": RENDERER_CHOICES}
+
+    def __post_init__(self) -> None:
+        check_choices(type(self), vars(self), "build.validate")
 
     def digest(self) -> str:
         """What a validation row depends on: the diagnostics settings and the table version."""

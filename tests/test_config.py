@@ -95,6 +95,32 @@ def test_every_mode_string_is_checked_when_the_config_loads(section, key):
         parse_scene_config(d, "scene.toml")
 
 
+def test_the_neural_preset_is_checked_when_the_config_loads():
+    d = base()
+    d["build"] = {"neural": {"preset": "huge"}}
+    with pytest.raises(ConfigError, match=r"scene\.toml\.build\.neural\.preset 'huge' must be one of tiny, cpu, full"):
+        parse_scene_config(d, "scene.toml")
+    d["build"] = {"neural": {"preset": "tiny"}}
+    assert parse_scene_config(d, "scene.toml").build.neural.preset == "tiny"
+
+
+def test_the_validation_renderer_is_checked_when_the_config_loads():
+    from histscene.config import RENDERER_CHOICES, ValidateConfig
+    from histscene.render import RENDERERS
+
+    assert tuple(RENDERER_CHOICES) == ("auto", *RENDERERS)  # the config's list is the renderer registry's
+    d = base()
+    d["build"] = {"validate": {"renderer": "nerf"}}
+    with pytest.raises(
+        ConfigError, match=r"scene\.toml\.build\.validate\.renderer 'nerf' must be one of auto, sparse, neural"
+    ):
+        parse_scene_config(d, "scene.toml")
+    with pytest.raises(ConfigError, match=r"build\.validate\.renderer 'nerf'"):  # as `validate-poses --renderer`
+        ValidateConfig(renderer="nerf")
+    d["build"] = {"validate": {"renderer": "sparse"}}
+    assert parse_scene_config(d, "scene.toml").build.validate.renderer == "sparse"
+
+
 def test_the_choices_a_config_accepts_are_the_ones_the_build_knows():
     from histscene import config as C
     from histscene.build import pairing, reconstruct, register, sift
