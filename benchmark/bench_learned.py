@@ -168,8 +168,8 @@ def summarise(scene_dir: Path) -> dict:
         "settings": None
         if rc is None
         else {
-            "prior_sigma_m": rc.prior_sigma_m,
-            "prior_sigma_up_m": rc.prior_sigma_up_m,
+            "prior_sigma_m": rc.priors.sigma_m,
+            "prior_sigma_up_m": rc.priors.sigma_up_m,
             "known_pose_refine_rotation": rc.known_poses.refine_rotation,
         },
         "model": {

@@ -70,7 +70,7 @@ class KnownPosesConfig:
     min_frame_points: int = 15  # observations a rig frame needs to keep its pose
     refine_focal: bool = False  # refine the focal length (False: fixed at the panorama self-calibration)
     refine_rotation: bool = True  # refine rig rotations (False: held where the rigs start them)
-    gps_prior: bool = True  # GPS position priors (build.reconstruct.prior_sigma_m, _up_m) fix the BA gauge
+    gps_prior: bool = True  # GPS position priors (build.reconstruct.priors.sigma_m, sigma_up_m) fix the BA gauge
     guided_matching: bool = True  # re-match posed pairs along their epipolar lines, then map again
     guided_band_px: float = 4.0  # guided matching: max distance to the pose's epipolar line, px
     guided_ratio: float = 0.8  # guided matching: best vs second-best candidate on the band (Lowe ratio)
@@ -86,6 +86,39 @@ class ReconstructLearnedConfig:
     min_pair_inliers: int = 15  # a pair is kept with this many fundamental-matrix inliers
 
 
+@dataclass(kw_only=True)
+class PanoConfig:
+    """``[build.reconstruct.pano]``: panoramas (frames sharing a pano id): stitch-aware pairing, focal priors and
+    camera rigs (histscene/build/rigs.py)."""
+
+    neighbours: int = 6  # pano pairing: nearest other panoramas whose frames are all paired
+    match_max_ratio: float = 0.8  # SIFT ratio test with pano pairing
+    focal_from_panoramas: bool = True  # pano pairing: focal prior from pure-rotation homographies in a panorama
+    rigs: bool = True  # pano pairing: each panorama a camera rig (one centre; frame rotations as below)
+    estimate_missing_headings: bool = False  # rigs: headings of frames without one, from homographies
+    rotations_from_best_sibling: bool = True  # rigs: heading-less frames placed by their best sibling's homography
+    rotations_from_homographies: bool = True  # rigs: every frame's rotation from all its sibling homographies
+    sibling_min_inliers: int = 100  # homography inliers (3 px) a sibling pair needs for the two options above
+
+
+@dataclass(kw_only=True)
+class PriorsConfig:
+    """``[build.reconstruct.priors]``: GPS positions as position priors (incremental mapper and known-pose BA)."""
+
+    enabled: bool = False  # GPS positions as incremental-mapper position priors (use_prior_position)
+    sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior, m
+    sigma_up_m: float = 10.0  # one-sigma vertical error of a position prior, m (height is assumed)
+    height_m: float = 2.5  # assumed camera height above the origin for priors, m
+
+
+@dataclass(kw_only=True)
+class SpatialConfig:
+    """``[build.reconstruct.spatial]``: GPS neighbourhoods of spatial, sequential and pano pairing."""
+
+    neighbours: int = 20  # GPS neighbours per image for spatial pairing (frames before and after, sequential)
+    max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart, m (spatial, pano)
+
+
 PAIRINGS = ("auto", "exhaustive", "spatial", "sequential", "pano")  # build.reconstruct.pairing
 MAPPERS = ("auto", "incremental", "known_poses")  # build.reconstruct.mapper
 MAPPER_PRESETS = ("auto", "default", "rig")  # build.reconstruct.mapper_preset
@@ -97,23 +130,9 @@ class ReconstructConfig:
     max_image_size: int = 1024  # long side for SIFT extraction, px
     max_num_features: int = 4096  # SIFT features per image
     pairing: str = "auto"  # auto | exhaustive | spatial | sequential | pano (stitch-aware, histscene/build/rigs.py)
-    pano_neighbours: int = 6  # pano pairing: nearest other panoramas whose frames are all paired
     match_max_ratio: float = 0.8  # SIFT ratio test of contemporary matching (COLMAP's default)
-    pano_match_max_ratio: float = 0.8  # SIFT ratio test with pano pairing
-    focal_from_panoramas: bool = True  # pano pairing: focal prior from pure-rotation homographies in a panorama
-    pano_rigs: bool = True  # pano pairing: each panorama a camera rig (one centre; frame rotations as below)
-    estimate_missing_headings: bool = False  # rigs: headings of frames without one, from homographies
-    rotations_from_best_sibling: bool = True  # rigs: heading-less frames placed by their best sibling's homography
-    rotations_from_homographies: bool = True  # rigs: every frame's rotation from all its sibling homographies
-    sibling_min_inliers: int = 100  # homography inliers (3 px) a sibling pair needs for the two options above
     mapper_preset: str = "auto"  # auto | default | rig (reconstruct.MAPPER_PRESETS; auto: rig when rigs are used)
-    pose_priors: bool = False  # GPS positions as mapper position priors (use_prior_position)
-    prior_sigma_m: float = 5.0  # one-sigma horizontal GPS error of a position prior, m
-    prior_sigma_up_m: float = 10.0  # one-sigma vertical error of a position prior, m (height is assumed)
-    prior_height_m: float = 2.5  # assumed camera height above the origin for priors, m
     exhaustive_max_images: int = 40  # 'auto' pairs exhaustively up to this many images (n²/2 pairs)
-    spatial_neighbours: int = 20  # GPS neighbours per image for spatial pairing
-    spatial_max_distance_m: float = 80.0  # never pair images whose GPS positions are farther apart, m
     num_threads: int = -1  # SIFT extraction and matching threads (-1: all cores); results do not depend on it
     map_threads: int = 1  # mapping + bundle adjustment threads; more is faster, but runs then differ slightly
     seed: int = 0  # COLMAP random seed (mapping, and the matches' geometric verification)
@@ -121,6 +140,9 @@ class ReconstructConfig:
     mapper: str = "auto"  # auto | incremental | known_poses (auto: known_poses with pano ids + headings)
     reuse_matches: bool = False  # keep a matched sfm/database.db of the same images (skip extraction/matching)
     features: str = "sift"  # sift | aliked-lightglue (known-pose mapping only)
+    pano: PanoConfig = field(default_factory=PanoConfig)
+    priors: PriorsConfig = field(default_factory=PriorsConfig)
+    spatial: SpatialConfig = field(default_factory=SpatialConfig)
     known_poses: KnownPosesConfig = field(default_factory=KnownPosesConfig)
     learned: ReconstructLearnedConfig = field(default_factory=ReconstructLearnedConfig)
 
@@ -130,7 +152,13 @@ class ReconstructConfig:
     RENAMED: ClassVar[dict] = {
         **{f"known_pose_{f}": f"known_poses.{f}" for f in KnownPosesConfig.__dataclass_fields__},
         **{f"learned_{f}": f"learned.{f}" for f in ReconstructLearnedConfig.__dataclass_fields__},
-    }
+        "pano_neighbours": "pano.neighbours", "pano_match_max_ratio": "pano.match_max_ratio", "pano_rigs": "pano.rigs",
+        **{f: f"pano.{f}" for f in ("focal_from_panoramas", "estimate_missing_headings", "rotations_from_best_sibling",
+                                    "rotations_from_homographies", "sibling_min_inliers")},
+        "pose_priors": "priors.enabled", "prior_sigma_m": "priors.sigma_m", "prior_sigma_up_m": "priors.sigma_up_m",
+        "prior_height_m": "priors.height_m",
+        "spatial_neighbours": "spatial.neighbours", "spatial_max_distance_m": "spatial.max_distance_m",
+    }  # fmt: skip
 
     def __post_init__(self) -> None:
         check_choices(type(self), vars(self), "build.reconstruct")

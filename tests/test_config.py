@@ -71,6 +71,15 @@ def test_unknown_scene_lists_builtins():
         ("register", "guided_rounds", r"build\.register\.guided\.rounds"),
         ("register", "propagate", r"build\.register\.propagation\.enabled"),
         ("register", "min_inliers", r"build\.register\.acceptance\.min_inliers"),
+        ("reconstruct", "pano_rigs", r"build\.reconstruct\.pano\.rigs: set rigs in \[build\.reconstruct\.pano\]"),
+        ("reconstruct", "sibling_min_inliers", r"build\.reconstruct\.pano\.sibling_min_inliers"),
+        (
+            "reconstruct",
+            "pose_priors",
+            r"build\.reconstruct\.priors\.enabled: set enabled in \[build\.reconstruct\.priors\]",
+        ),
+        ("reconstruct", "prior_sigma_up_m", r"build\.reconstruct\.priors\.sigma_up_m"),
+        ("reconstruct", "spatial_max_distance_m", r"build\.reconstruct\.spatial\.max_distance_m"),
     ],
 )
 def test_a_flat_key_of_the_old_layout_names_its_new_table_and_key(section, old, new):
@@ -130,6 +139,23 @@ def test_the_choices_a_config_accepts_are_the_ones_the_build_knows():
     assert set(C.MAPPER_PRESETS) == {"auto", *reconstruct.MAPPER_PRESETS}
     assert set(C.PREPROCESS_MODES) == set(sift.PREPROCESS)
     assert set(C.REGISTER_FEATURES) == set(register.FEATURES)
+
+
+def test_the_reconstruct_tables_are_read_from_toml_and_every_old_flat_key_is_renamed():
+    from histscene.config import ReconstructConfig
+
+    d = base()
+    d["build"] = {"reconstruct": {"pano": {"neighbours": 3, "rigs": False}, "priors": {"enabled": True, "sigma_m": 1.0},
+                                  "spatial": {"max_distance_m": 50.0}}}  # fmt: skip
+    rc = parse_scene_config(d, "scene.toml").build.reconstruct
+    assert (rc.pano.neighbours, rc.pano.rigs, rc.pano.sibling_min_inliers) == (3, False, 100)
+    assert (rc.priors.enabled, rc.priors.sigma_m, rc.priors.sigma_up_m) == (True, 1.0, 10.0)
+    assert (rc.spatial.max_distance_m, rc.spatial.neighbours) == (50.0, 20)
+    # every renamed key points at a field that exists, and no renamed key is still a field of its own
+    for old, new in ReconstructConfig.RENAMED.items():
+        table, key = new.split(".")
+        assert key in type(getattr(rc, table)).__dataclass_fields__, new
+        assert old not in ReconstructConfig.__dataclass_fields__, old
 
 
 def test_nested_tables_validation_and_prescreen_are_set_from_toml():

@@ -294,7 +294,9 @@ def test_rotations_can_be_held_at_the_headings(panorama_scene):
         reconstruct.run(scene=cfg, layout=layout)
     manifest = pd.read_parquet(layout.manifest("contemporary"))
     origin = (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt)
-    start, _ = homography_rotations(layout.database, manifest, min_inliers=cfg.build.reconstruct.sibling_min_inliers)
+    start, _ = homography_rotations(
+        layout.database, manifest, min_inliers=cfg.build.reconstruct.pano.sibling_min_inliers
+    )
     heading = {p: h for p, h in zip(manifest["path"], manifest["compass_deg"], strict=True) if np.isfinite(h)}
 
     def turn_spread_deg(refine: bool) -> float:

@@ -157,7 +157,7 @@ frames. {lr["photos_with_30_or_more_inliers"]} of the {lr["historic"]} archival 
 views, through real lenses (median field of view {p30["horizontal_fov_deg"]:.0f}°), leave
   the camera's distance uncertain (centre σ median {p30["centre_std_m"]:.1f} m; \
 {p30["centre_std_at_most_1m"]} of them within 1 m). GPS priors of σ {prior["settings"]["prior_sigma_m"]:g} m
-  (`prior_sigma_m = {prior["settings"]["prior_sigma_m"]:g}`, `prior_sigma_up_m = \
+  (`priors.sigma_m = {prior["settings"]["prior_sigma_m"]:g}`, `priors.sigma_up_m = \
 {prior["settings"]["prior_sigma_up_m"]:g}`; the default stays {learned["settings"]["prior_sigma_m"]:g} m) let \
 {prior["register"]["registered"]} pass on that rebuild, with overlays on the
   palace. A fresh learned build took {fresh["wall_s"] / 60:.0f} min on these 2 cores (target 10;

@@ -13,8 +13,8 @@ corrected:
    tolerance (GPS is metres off);
 3. bundle adjustment with the rig poses free, sensor-from-rig and the intrinsics (focal prior of the
    panorama self-calibration) fixed, Cauchy loss, and one GPS position prior per frame
-   (``known_pose_gps_prior``: COLMAP's pose-prior bundle adjustment, σ ``prior_sigma_m`` /
-   ``prior_sigma_up_m``; the priors fix the gauge, so scale and position do not drift); outlier points
+   (``known_pose_gps_prior``: COLMAP's pose-prior bundle adjustment, σ ``priors.sigma_m`` /
+   ``priors.sigma_up_m``; the priors fix the gauge, so scale and position do not drift); outlier points
    are filtered, tracks completed, merged and retriangulated with tightening thresholds,
    ``known_pose_rounds`` times;
 4. frames without a heading (a heading range in the source) share their panorama's centre: where it is
@@ -338,9 +338,9 @@ def _position_priors(recon: pycolmap.Reconstruction, gps_by_image: dict, cfg: Re
     """One GPS position prior per registered frame (on its reference image, else its first image).
 
     A panorama's GPS is one measurement: its rig frame gets one prior, not one per sensor. Covariance
-    diag(``prior_sigma_m``², ``prior_sigma_m``², ``prior_sigma_up_m``²) in ENU metres.
+    diag(``priors.sigma_m``², ``priors.sigma_m``², ``priors.sigma_up_m``²) in ENU metres.
     """
-    cov = np.diag([cfg.prior_sigma_m**2, cfg.prior_sigma_m**2, cfg.prior_sigma_up_m**2])
+    cov = np.diag([cfg.priors.sigma_m**2, cfg.priors.sigma_m**2, cfg.priors.sigma_up_m**2])
     priors = []
     for frame_id in recon.reg_frame_ids():
         frame = recon.frames[frame_id]

@@ -82,16 +82,16 @@ def _pano(manifest, names, enu, groups, cfg) -> set:
         groups,
         mean,
         duplicate_primary(manifest),
-        neighbours=cfg.pano_neighbours,
-        max_distance_m=cfg.spatial_max_distance_m,
+        neighbours=cfg.pano.neighbours,
+        max_distance_m=cfg.spatial.max_distance_m,
     )
 
 
 PAIRINGS = {
     "exhaustive": lambda manifest, names, enu, groups, cfg: exhaustive_pairs(names),
     "spatial": lambda manifest, names, enu, groups, cfg: spatial_pairs(
-        names, enu, neighbours=cfg.spatial_neighbours, max_distance_m=cfg.spatial_max_distance_m
+        names, enu, neighbours=cfg.spatial.neighbours, max_distance_m=cfg.spatial.max_distance_m
     ),
-    "sequential": lambda manifest, names, enu, groups, cfg: sequential_pairs(names, cfg.spatial_neighbours),
+    "sequential": lambda manifest, names, enu, groups, cfg: sequential_pairs(names, cfg.spatial.neighbours),
     "pano": _pano,
 }

@@ -1,5 +1,5 @@
 """Priors of the contemporary mapping written into the COLMAP database: focal lengths (the manifest's, or each
-panorama's self-calibration from its pure-rotation homographies) and GPS positions (``pose_priors``)."""
+panorama's self-calibration from its pure-rotation homographies) and GPS positions (``priors.enabled``)."""
 
 from __future__ import annotations
 
@@ -85,9 +85,9 @@ def panorama_focal_priors(database: Path, manifest: pd.DataFrame) -> dict:
 
 
 def write_position_priors(database: Path, manifest: pd.DataFrame, origin, cfg: ReconstructConfig) -> int:
-    """GPS positions (ENU metres, height = origin + ``prior_height_m``) as the mapper's position priors."""
+    """GPS positions (ENU metres, height = origin + ``priors.height_m``) as the mapper's position priors."""
     rows = manifest.set_index("path")
-    cov = np.diag([cfg.prior_sigma_m**2, cfg.prior_sigma_m**2, cfg.prior_sigma_up_m**2])
+    cov = np.diag([cfg.priors.sigma_m**2, cfg.priors.sigma_m**2, cfg.priors.sigma_up_m**2])
     n = 0
     db = pycolmap.Database.open(database)
     try:
@@ -97,7 +97,7 @@ def write_position_priors(database: Path, manifest: pd.DataFrame, origin, cfg: R
             r = rows.loc[image.name]
             if not (np.isfinite(r["lat"]) and np.isfinite(r["lon"])):
                 continue
-            xyz = geodetic_to_enu(r["lat"], r["lon"], origin[2] + cfg.prior_height_m, origin)
+            xyz = geodetic_to_enu(r["lat"], r["lon"], origin[2] + cfg.priors.height_m, origin)
             prior = pycolmap.PosePrior()
             prior.corr_data_id = image.data_id
             prior.position = np.asarray(xyz, float).reshape(3, 1)

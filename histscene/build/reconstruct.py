@@ -7,8 +7,8 @@ exhaustively only up to ``exhaustive_max_images``; frames cut from panoramas (se
 identical GPS position) get stitch-aware ``pano`` pairs (``histscene/build/rigs.py``); other images are paired
 with their GPS neighbours (plus sequential neighbours for images without GPS).
 
-Options measured in docs/REGISTRATION.md: ``focal_from_panoramas`` (each frame's focal length from the
-pure-rotation homographies inside its panorama, set as a prior) and ``pose_priors`` (GPS positions as
+Options measured in docs/REGISTRATION.md: ``pano.focal_from_panoramas`` (each frame's focal length from the
+pure-rotation homographies inside its panorama, set as a prior) and ``priors.enabled`` (GPS positions as
 position priors of the incremental mapper: ``use_prior_position``).
 """
 
@@ -168,7 +168,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             )
             number_images_in_order(tmp_db, names)
         n_focal = set_focal_priors(tmp_db, manifest)
-        n_priors = write_position_priors(tmp_db, manifest, origin, cfg) if cfg.pose_priors and not reuse else 0
+        n_priors = write_position_priors(tmp_db, manifest, origin, cfg) if cfg.priors.enabled and not reuse else 0
         times["extract_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -180,7 +180,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             match_pairs(
                 tmp_db,
                 sorted(pairs),
-                max_ratio=cfg.pano_match_max_ratio if method == "pano" else cfg.match_max_ratio,
+                max_ratio=cfg.pano.match_max_ratio if method == "pano" else cfg.match_max_ratio,
                 seed=cfg.seed,
                 workers=(os.cpu_count() or 1) if cfg.num_threads < 1 else cfg.num_threads,
                 tmp=Path(tmp),
@@ -188,17 +188,17 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         times["match_s"] = time.perf_counter() - t0
         pano_focal = {}
         panoramic = method == "pano" or mapper == "known_poses"  # known poses need rigs and a focal length
-        if cfg.focal_from_panoramas and panoramic:
+        if cfg.pano.focal_from_panoramas and panoramic:
             pano_focal = panorama_focal_priors(tmp_db, manifest)
             log.info(f"reconstruct: focal self-calibration from panoramas: {pano_focal}")
         rigs, rotations = {}, {}
-        if (cfg.pano_rigs and method == "pano") or mapper == "known_poses":
-            headings = missing_headings(tmp_db, manifest) if cfg.estimate_missing_headings else {}
+        if (cfg.pano.rigs and method == "pano") or mapper == "known_poses":
+            headings = missing_headings(tmp_db, manifest) if cfg.pano.estimate_missing_headings else {}
             averaged = None
-            if cfg.rotations_from_homographies:
-                rotations, averaged = homography_rotations(tmp_db, manifest, min_inliers=cfg.sibling_min_inliers)
-            elif cfg.rotations_from_best_sibling:
-                rotations = sibling_rotations(tmp_db, manifest, min_inliers=cfg.sibling_min_inliers)
+            if cfg.pano.rotations_from_homographies:
+                rotations, averaged = homography_rotations(tmp_db, manifest, min_inliers=cfg.pano.sibling_min_inliers)
+            elif cfg.pano.rotations_from_best_sibling:
+                rotations = sibling_rotations(tmp_db, manifest, min_inliers=cfg.pano.sibling_min_inliers)
             rigs = write_pano_rigs(tmp_db, manifest, headings, rotations, override_recorded=averaged is not None)
             rigs["headings_from_homographies"] = len(headings)
             rigs["rotations_from_best_sibling"] = len(rotations) if averaged is None else 0
@@ -258,7 +258,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "mean_track_length": model.compute_mean_track_length(),
         "pairing": method,
         "pairs": len(pairs),
-        "match_max_ratio": cfg.pano_match_max_ratio if method == "pano" else cfg.match_max_ratio,
+        "match_max_ratio": cfg.pano.match_max_ratio if method == "pano" else cfg.match_max_ratio,
         "images_with_focal_prior": n_focal,
         "panorama_focal": pano_focal,
         "images_with_position_prior": n_priors,
