@@ -30,9 +30,9 @@ def test_a_changed_results_file_changes_the_readme_and_check_fails(tmp_path, cap
     build = json.loads((results / "build_demo.json").read_text())
     build["wall_s"] = 987.6
     (results / "build_demo.json").write_text(json.dumps(build))
-    neural = json.loads((results / "neural_demo_cpu.json").read_text())
+    neural = json.loads((results / "neural_demo_cpu_real-build.json").read_text())
     neural["ray_cache"]["median_normal_error_deg"] = 33.33
-    (results / "neural_demo_cpu.json").write_text(json.dumps(neural))
+    (results / "neural_demo_cpu_real-build.json").write_text(json.dumps(neural))
     section = readme_figures.measured_section(results)
     assert "**987.6 s** end to end" in section and "median normal error of 33.3°" in section
     readme = tmp_path / "README.md"
