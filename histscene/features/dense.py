@@ -22,6 +22,8 @@ them); the checked file's digest is part of ``describe()``, so it names the cach
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 from histscene.errors import HistsceneError
@@ -49,7 +51,7 @@ def load_by_order(net, state: dict, path) -> None:
     net.load_state_dict(mapped, strict=True)
 
 
-class DenseBackbone:
+class DenseBackbone(ABC):
     """Shared geometry, pooling and loading; subclasses set the network, its weights and its dense map."""
 
     kind = "patch"
@@ -95,9 +97,9 @@ class DenseBackbone:
         self.net = net.eval().to(self.device)
 
     # -- what a backbone defines
+    @abstractmethod
     def build(self):
         """The network with random weights (torch.nn.Module)."""
-        raise NotImplementedError
 
     def load(self, net, state: dict, path) -> None:
         """Load ``state`` into ``net``; CheckpointMismatch naming ``path`` when it does not fit."""
@@ -107,9 +109,9 @@ class DenseBackbone:
             first = str(exc).strip().splitlines()[0][:300]
             raise CheckpointMismatch(f"{path}: not a {self.name} checkpoint for {self.network}: {first}") from exc
 
+    @abstractmethod
     def dense(self, x):
         """Network input (B, 3, input_px, input_px) float -> dense map (B, C, h, w)."""
-        raise NotImplementedError
 
     # -- shared
     def describe(self) -> dict:
