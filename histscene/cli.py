@@ -17,9 +17,9 @@ from histscene.errors import HistsceneError
 
 # verb group -> module that registers it (a plain dict, in the order shown by --help)
 COMMAND_MODULES: dict[str, str] = {
-    "build": "histscene.build.commands",  # build, scenes
+    "build": "histscene.build.commands",  # build, status, scenes
     "sources": "histscene.sources.commands",  # manifests, dataset-card
-    "features": "histscene.features.commands",  # filter-targets, embed; weights NAME (backbones)
+    "features": "histscene.features.commands",  # filter-targets, embed, weights
     "validation": "histscene.review.commands",  # validate-poses, review, table3
     "neural": "histscene.neural.commands",  # neural, render
     "evaluation": "histscene.evaluation.commands",  # eval, leaderboard, convert
@@ -35,7 +35,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"histscene {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    modules = []
     for module_name in COMMAND_MODULES.values():
         try:
             module = importlib.import_module(module_name)
@@ -44,10 +43,6 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
-        modules.append(module)
-    for module in modules:  # a group may add arguments to another group's verbs (features -> `weights NAME`)
-        if hasattr(module, "extend"):
-            module.extend(sub)
     return parser
 
 
