@@ -67,6 +67,7 @@ class KnownPosesConfig:
     pnp_max_offset_m: float = 3.0  # a PnP-registered frame must lie this close to its panorama's centre, m
     centre_rotation: bool = True  # a heading-less frame at its panorama's known centre: solve its rotation only
     heading_margin_deg: float = 10.0  # a frame with a heading range must face within it ± this, degrees
+    max_heading_drift_deg: float = 15.0  # p90 of |model heading - recorded heading| above this: flagged, degrees
     min_frame_points: int = 15  # observations a rig frame needs to keep its pose
     refine_focal: bool = False  # refine the focal length (False: fixed at the panorama self-calibration)
     refine_rotation: bool = True  # refine rig rotations (False: held where the rigs start them)
@@ -122,7 +123,7 @@ class SpatialConfig:
 PAIRINGS = ("auto", "exhaustive", "spatial", "sequential", "pano")  # build.reconstruct.pairing
 MAPPERS = ("auto", "incremental", "known_poses")  # build.reconstruct.mapper
 MAPPER_PRESETS = ("auto", "default", "rig")  # build.reconstruct.mapper_preset
-RECONSTRUCT_FEATURES = ("sift", "aliked-lightglue")  # build.reconstruct.features
+RECONSTRUCT_FEATURES = ("auto", "sift", "aliked-lightglue")  # build.reconstruct.features
 
 
 @dataclass(kw_only=True)
@@ -139,7 +140,7 @@ class ReconstructConfig:
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model of the contemporary images (one per image)
     mapper: str = "auto"  # auto | incremental | known_poses (auto: known_poses with pano ids + headings)
     reuse_matches: bool = False  # keep a matched sfm/database.db of the same images (skip extraction/matching)
-    features: str = "sift"  # sift | aliked-lightglue (known-pose mapping only)
+    features: str = "auto"  # auto (learned for known-pose scenes, with the weights) | sift | aliked-lightglue
     pano: PanoConfig = field(default_factory=PanoConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)
     spatial: SpatialConfig = field(default_factory=SpatialConfig)
@@ -235,7 +236,7 @@ class AcceptanceConfig:
 
 PREPROCESS_MODES = ("none", "clahe", "gamma", "gamma+clahe")  # build.register.preprocess
 MATCHING_MODES = ("global", "retrieval")  # build.register.matching
-REGISTER_FEATURES = ("sift", "aliked-lightglue", "sift+aliked-lightglue")  # build.register.features
+REGISTER_FEATURES = ("auto", "sift", "aliked-lightglue", "sift+aliked-lightglue")  # build.register.features
 
 
 @dataclass(kw_only=True)
@@ -259,7 +260,7 @@ class RegisterConfig:
     pp_prior_frac: float = 0.05  # one-sigma prior of the principal point around the centre, × image size
     naive: bool = False  # the plain pipeline: no preprocessing, default SIFT, matches only to few images
     feature_workers: int = 2  # processes extracting historic SIFT ahead of matching (1: none)
-    features: str = "sift"  # sift | aliked-lightglue | sift+aliked-lightglue (learned where SIFT fails)
+    features: str = "auto"  # auto (sift+aliked-lightglue with weights, else sift) | sift | aliked-lightglue | sift+...
     guided: GuidedConfig = field(default_factory=GuidedConfig)
     propagation: PropagationConfig = field(default_factory=PropagationConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)

@@ -1,8 +1,18 @@
-"""Shared fixtures: one real build of the tiny demo with its neural scene, built once per test session."""
+"""Shared fixtures: one real build of the tiny demo with its neural scene, built once per test session.
+
+The learned features' weights folder points at an empty folder for every test, so that ``features = "auto"``
+resolves the same way (SIFT) whether or not the machine running the tests has `histscene weights` installed; a
+test of the learned path writes its own checkpoints and names their folder.
+"""
+
+import os
+import tempfile
 
 import pytest
 
 from histscene.layout import SceneLayout
+
+os.environ["HISTSCENE_LIGHTGLUE_WEIGHTS"] = tempfile.mkdtemp(prefix="histscene-no-weights-")
 
 
 @pytest.fixture(scope="session")

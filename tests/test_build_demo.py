@@ -3,6 +3,7 @@
 import json
 import shutil
 import sqlite3
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -221,6 +222,61 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
     cfg.build.register = dataclasses.replace(cfg.build.register, features="sift")
     with pytest.raises(ValueError, match="reconstructed with learned features"):
         register_stage.run(scene=cfg, layout=layout, overwrite=True)
+
+
+def _published_weights():
+    """The folder `histscene weights` installs into (torch's hub cache) when it holds the published files."""
+    import torch
+
+    from histscene.build.learned.choice import WeightsMismatch, installed_weights
+    from histscene.config import RegisterConfig
+
+    folder = Path(torch.hub.get_dir()) / "checkpoints"
+    try:
+        _, ok = installed_weights(RegisterConfig(learned=LearnedConfig(weights_dir=str(folder))))
+    except WeightsMismatch:
+        ok = False
+    return folder if ok else None
+
+
+PUBLISHED_WEIGHTS = _published_weights()
+
+
+@pytest.mark.skipif(PUBLISHED_WEIGHTS is None, reason="the published weights are not installed (`histscene weights`)")
+def test_the_default_features_run_the_published_weights_and_repeat_exactly(tiny, tmp_path):
+    """``features = "auto"`` with the published ALIKED + LightGlue checkpoints installed: the register stage runs
+    SIFT, then the learned features for the photos SIFT leaves, says so, and a rerun gives the same table."""
+    import dataclasses
+
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    assert cfg.build.register.features == "auto"
+    learned = LearnedConfig(weights_dir=str(PUBLISHED_WEIGHTS), max_keypoints=512, max_side=480, top_k=3)
+    cfg.build.register = dataclasses.replace(cfg.build.register, learned=learned)
+    tables = []
+    for _ in range(2):
+        summary = register_stage.run(scene=cfg, layout=layout, overwrite=True)
+        tables.append(pd.read_parquet(layout.registration).drop(columns=["seconds", "extract_seconds"],
+                                                                 errors="ignore"))  # fmt: skip
+    assert summary["features"] == "sift+aliked-lightglue"
+    choice = summary["features_choice"]
+    assert choice["requested_register"] == "auto" and choice["weights_installed"] and not choice["warning"]
+    assert {w["published"] for w in summary["learned_weights"].values()} == {True}
+    sift_registered = json.loads(tiny.registration_report.read_text())["registered"]
+    assert summary["registered"] >= sift_registered
+    assert set(summary["registered_by_features"]) <= {"sift", "aliked-lightglue"}
+    pd.testing.assert_frame_equal(tables[0], tables[1])  # the same poses, counts and reasons on a rerun
+
+
+def test_without_weights_the_default_runs_sift_and_every_report_says_so(tiny):
+    """The module's build ran with no weights installed (the tests' empty weights folder): SIFT ran, warned."""
+    for report in (tiny.registration_report, tiny.reconstruct_report):
+        choice = json.loads(report.read_text())["features_choice"]
+        assert choice["requested_register"] == "auto" and not choice["weights_installed"]
+        assert "histscene weights" in choice["warning"]
+    assert json.loads(tiny.registration_report.read_text())["features"] == "sift"
+    assert json.loads(tiny.reconstruct_report.read_text())["features"] == "sift"
 
 
 def _own_folders(tiny, tmp_path, with_gps):

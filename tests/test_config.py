@@ -138,7 +138,8 @@ def test_the_choices_a_config_accepts_are_the_ones_the_build_knows():
     assert set(C.MAPPERS) == {"auto", *reconstruct.MAPPERS}
     assert set(C.MAPPER_PRESETS) == {"auto", *reconstruct.MAPPER_PRESETS}
     assert set(C.PREPROCESS_MODES) == set(sift.PREPROCESS)
-    assert set(C.REGISTER_FEATURES) == set(register.FEATURES)
+    assert set(C.REGISTER_FEATURES) == {"auto", *register.FEATURES}  # auto: histscene.build.learned.choice
+    assert set(C.RECONSTRUCT_FEATURES) == {"auto", "sift", "aliked-lightglue"}
 
 
 def test_the_reconstruct_tables_are_read_from_toml_and_every_old_flat_key_is_renamed():

@@ -90,6 +90,8 @@ def test_known_poses_put_the_frames_in_one_metric_model(panorama_scene):
         members = [g for n, g in zip(names, got, strict=True) if n.startswith(f"p{p}_")]
         if len(members) > 1:
             assert np.ptp(np.array(members), axis=0).max() < 0.3
+    heading = summary["heading_check"]  # headings were recorded ~1° off: the model keeps them
+    assert heading["frames"] >= 20 and not heading["flagged"] and heading["p90_deg"] < 3.0
     averaged = summary["rigs"]["rotations_from_homographies"]
     assert averaged["frames"] == 25 and averaged["frames_without_recorded_heading"] == 1
     assert abs(averaged["elevation_deg"]["median"]) < 1.0  # the frames were rendered level
@@ -115,6 +117,27 @@ def test_known_poses_put_the_frames_in_one_metric_model(panorama_scene):
     report = read_json(layout.alignment)
     assert report["metric"]
     assert report["residual_horizontal_m"]["median"] < 2.5
+
+
+def test_heading_drift_flags_a_model_whose_frames_turned_from_their_recorded_headings():
+    from types import SimpleNamespace
+
+    from histscene.build.rigs import heading_drift
+
+    def image(name, heading):
+        rot = SimpleNamespace(matrix=lambda: cam_from_enu_heading(heading))
+        return SimpleNamespace(name=name, has_pose=True, cam_from_world=lambda: SimpleNamespace(rotation=rot))
+
+    recorded = [10.0, 100.0, 200.0, 350.0, np.nan]
+    manifest = pd.DataFrame({"path": [f"f{i}" for i in range(5)], "compass_deg": recorded})
+    faced = [12.0, 99.0, 201.0, 2.0, 0.0]  # 2° ... 12° across north; the last frame has no recorded heading
+    model = SimpleNamespace(images={i: image(f"f{i}", h) for i, h in enumerate(faced)})
+    check = heading_drift(model, manifest, max_p90_deg=15.0)
+    assert check["frames"] == 4 and check["max_deg"] == pytest.approx(12.0) and not check["flagged"]
+    turned = SimpleNamespace(images={i: image(f"f{i}", h + 37.0) for i, h in enumerate(recorded[:4])})
+    check = heading_drift(turned, manifest, max_p90_deg=15.0)
+    assert check["flagged"] and check["p90_deg"] == pytest.approx(37.0)
+    assert heading_drift(model, manifest.assign(compass_deg=np.nan), max_p90_deg=15.0) is None
 
 
 def test_guided_matching_keeps_only_epipolar_consistent_descriptor_matches():

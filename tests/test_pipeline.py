@@ -159,7 +159,8 @@ def test_every_declared_input_exists():
     layout = SceneLayout(Path("/nonexistent"))
     assert list(STAGE_INPUTS) == ALL
     for i, (stage, decl) in enumerate(STAGE_INPUTS.items()):
-        assert set(decl) - {"config_if"} == {"config", "stages", "files"}
+        assert set(decl) - {"config_if", "derived"} == {"config", "stages", "files"}
+        assert set(decl.get("derived", ())) <= set(pipeline.DERIVED), stage
         conditional = [(cond, paths) for cond, _, paths in decl.get("config_if", ())]
         assert set(decl["stages"]) <= set(ALL[:i]), stage  # only earlier stages
         for name in decl["files"]:

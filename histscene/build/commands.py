@@ -34,9 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gps", type=Path, help="CSV of contemporary GPS (image, lat, lon[, alt]); else non-metric")
     p.add_argument("--naive", action="store_true", help="register with the plain pipeline (for comparison)")
     p.add_argument(
-        "--features", choices=["sift", "aliked-lightglue", "sift+aliked-lightglue"],
+        "--features", choices=["auto", "sift", "aliked-lightglue", "sift+aliked-lightglue"],
         help="local features of reconstruct (known-pose scenes; aliked-lightglue only) and register (sift+...: "
-        "learned for the photos SIFT leaves); the learned ones need `histscene weights` once (default: sift)",
+        "learned for the photos SIFT leaves); the learned ones need `histscene weights` once (default: the "
+        "config's, auto: the learned ones where their weights are installed, else SIFT with a warning)",
     )  # fmt: skip
     p.set_defaults(func=_build)
 

@@ -48,8 +48,10 @@ STAGES: dict[str, str] = {
 #   keys it reads; a path that names a sub-table not present yet also matches the flat keys that carry its
 #   name as a prefix ("build.register.learned" = the table [build.register.learned], or the
 #   build.register.learned_* keys of a config that keeps them flat);
-# - "config_if" (optional): (path, value, paths): the config paths it reads only while the key at path has
-#   that value;
+# - "config_if" (optional): (path, values, paths): the config paths it reads only while the key at path has
+#   one of those values;
+# - "derived" (optional): keys of DERIVED, what the stage resolves from the config and the machine (the features
+#   that ``auto`` resolves to against the installed weights);
 # - "stages": the earlier stages whose outputs it reads (their fingerprints are part of its own);
 # - "files": the scene-folder files it reads that no build stage writes (SceneLayout attribute names, hashed
 #   by content), such as the review decisions that `histscene review` edits.
@@ -61,15 +63,21 @@ STAGE_INPUTS: dict[str, dict[str, tuple]] = {
         "config_if": (
             (
                 "build.reconstruct.features",
-                "aliked-lightglue",
+                ("auto", "aliked-lightglue"),
                 ("build.register.features", "build.register.learned", "build.register.verify_max_error_px"),
             ),
         ),
         "stages": ("ingest",),
         "files": (),
+        "derived": ("features",),
     },
     "align": {"config": ("origin", "build.align"), "stages": ("ingest", "reconstruct"), "files": ()},
-    "register": {"config": ("build.register",), "stages": ("ingest", "reconstruct", "align"), "files": ()},
+    "register": {
+        "config": ("build.register",),
+        "stages": ("ingest", "reconstruct", "align"),
+        "files": (),
+        "derived": ("features",),
+    },
     "filter": {"config": ("build.filter",), "stages": ("ingest",), "files": ()},
     "neural": {"config": ("build.neural",), "stages": ("ingest", "reconstruct", "align"), "files": ()},
     "validate": {"config": ("build.validate",), "stages": ("ingest", "align", "register"), "files": ()},
@@ -84,6 +92,16 @@ STAGE_INPUTS: dict[str, dict[str, tuple]] = {
         "files": (),
     },
 }
+
+
+def _features(scene: SceneConfig) -> dict:
+    from histscene.build.learned.choice import scene_choice
+
+    return scene_choice(scene).fingerprint()
+
+
+# what stages resolve from the config and the machine, by the names STAGE_INPUTS' "derived" uses
+DERIVED = {"features": _features}
 
 
 @dataclass(kw_only=True)
@@ -139,7 +157,7 @@ def _file_digest(path: Path) -> str:
 def _config_paths(data: dict, decl: dict) -> tuple[str, ...]:
     """The config paths a stage reads with this config: its "config" and the "config_if" paths whose
     condition holds."""
-    extra = [paths for cond, value, paths in decl.get("config_if", ()) if _config_value(data, cond) == value]
+    extra = [paths for cond, values, paths in decl.get("config_if", ()) if _config_value(data, cond) in values]
     return tuple(decl["config"]) + tuple(p for paths in extra for p in paths)
 
 
@@ -147,6 +165,7 @@ def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, d
     """Per stage, the digests of everything it reads: {"config": {path: digest}, "files": {name: digest},
     "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs)."""
     data = scene.to_dict()
+    derived: dict[str, str] = {}  # computed once, for the stages that declare them
     out: dict[str, dict[str, dict[str, str]]] = {}
     for stage, decl in STAGE_INPUTS.items():  # pipeline order: an earlier stage's entry is already there
         out[stage] = {
@@ -154,6 +173,10 @@ def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, d
             "files": {name: _file_digest(getattr(layout, name)) for name in decl["files"]},
             "stages": {up: _digest(out[up]) for up in decl["stages"]},
         }
+        for key in decl.get("derived", ()):
+            if key not in derived:
+                derived[key] = _digest(DERIVED[key](scene))
+            out[stage].setdefault("derived", {})[key] = derived[key]
     return out
 
 
@@ -178,11 +201,12 @@ def _stale_reasons(layout: SceneLayout, stage: str, now: dict[str, dict[str, str
         return ["its marker predates input fingerprints"]
 
     def changed(kind: str) -> list[str]:
-        return [k for k, d in now[kind].items() if before.get(kind, {}).get(k) != d]
+        return [k for k, d in now.get(kind, {}).items() if before.get(kind, {}).get(k) != d]
 
     reasons = [f"config {p} changed" for p in changed("config")]
     reasons += [f"{layout.rel(getattr(layout, n))} changed" for n in changed("files")]
     reasons += [f"inputs of {s} changed" for s in changed("stages")]
+    reasons += [f"the {k} it resolves to changed (installed weights)" for k in changed("derived")]
     return reasons or ["its inputs changed"]
 
 

@@ -26,10 +26,11 @@ import pycolmap
 
 from histscene.build.ingest import read_manifest
 from histscene.build.known_poses import can_use_known_poses, reconstruct_known_poses
+from histscene.build.learned.choice import scene_choice
 from histscene.build.pairing import choose_pairs
 from histscene.build.pano_rotations import homography_rotations, missing_headings, sibling_rotations
 from histscene.build.priors import panorama_focal_priors, set_focal_priors, write_position_priors
-from histscene.build.rigs import write_pano_rigs
+from histscene.build.rigs import heading_drift, write_pano_rigs
 from histscene.build.sfm_features import (
     database_matches_images,
     extraction_options,
@@ -121,6 +122,16 @@ def _map_by_known_poses(database, layout, manifest, origin, cfg, rigs, n_priors,
 MAPPERS = {"incremental": _map_incremental, "known_poses": _map_by_known_poses}
 
 
+def check(*, scene: SceneConfig) -> None:
+    """Before anything is written: the features resolve (``auto`` against the installed weights), and learned
+    matching asked for by name has its checkpoint files."""
+    scene_choice(scene)
+    if scene.build.reconstruct.features == "aliked-lightglue":
+        from histscene.build.learned.weights import weight_paths
+
+        weight_paths(scene.build.register)
+
+
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     cfg = scene.build.reconstruct
     manifest = read_manifest(layout, "contemporary")
@@ -136,6 +147,10 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         mapper = "known_poses" if can_use_known_poses(manifest) else "incremental"
     if mapper not in MAPPERS:
         raise ValueError(f"build.reconstruct.mapper {cfg.mapper!r} must be auto or one of {sorted(MAPPERS)}")
+    choice = scene_choice(scene)
+    cfg = dataclasses.replace(cfg, features=choice.reconstruct(mapper))
+    if choice.warning and choice.requested_reconstruct == "auto" and mapper == "known_poses":
+        log.warning(f"reconstruct: {choice.warning}")
     reuse = cfg.reuse_matches and database_matches_images(layout.database, names)
     # A database left by an interrupted run may hold half of the features: start it afresh.
     if layout.database.exists() and not reuse:
@@ -235,6 +250,14 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
                 f"scene {scene.name}: SfM produced no model from {len(names)} images and {len(pairs)} pairs "
                 f"({method} pairing). The images may not overlap, or have too little texture."
             )
+        heading_check = None
+        if mapper == "known_poses":  # the model is in the ENU frame: its headings can be read off
+            heading_check = heading_drift(model, manifest, max_p90_deg=cfg.known_poses.max_heading_drift_deg)
+            if heading_check and heading_check["flagged"]:
+                log.warning(
+                    f"reconstruct: the model's frames face {heading_check['p90_deg']:.1f}° (p90) from their recorded "
+                    f"headings, beyond {heading_check['bound_p90_deg']:g}°: the rig rotations drifted"
+                )
         # publish: database, then the model folder (renamed into place whole)
         shutil.move(tmp_db, layout.database)
         if learned_info is not None:
@@ -267,7 +290,9 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "mapper": mapper,
         "reused_matches": reuse,
         "known_poses": known,
+        "heading_check": heading_check,
         "features": cfg.features,
+        "features_choice": choice.to_json(),
         "learned_matching": learned_info,
         "seconds": {k: round(v, 2) for k, v in times.items()},
     }

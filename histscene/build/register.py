@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
+from histscene.build.learned.choice import scene_choice
 from histscene.build.point_index import PointIndex
 from histscene.build.pose_solve import Registration, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
@@ -355,14 +356,29 @@ def _summary(ctx: _Context, records: dict[str, Registration], table: pd.DataFram
     }
 
 
+def check(*, scene: SceneConfig) -> None:
+    """Before anything is written: the features resolve (``auto`` against the installed weights), and learned
+    features asked for have their checkpoint files."""
+    choice = scene_choice(scene)
+    if choice.register != "sift":
+        from histscene.build.learned.weights import weight_paths
+
+        weight_paths(dataclasses.replace(scene.build.register, features=choice.register))
+
+
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     """Register every historic photo of the manifest; writes the records, the table and the report."""
-    cfg = scene.build.register
+    choice = scene_choice(scene)
+    if choice.warning:
+        log.warning(f"register: {choice.warning}")
+    cfg = dataclasses.replace(scene.build.register, features=choice.register)
     alignment = read_alignment(layout)
     metric = bool(alignment["metric"])
     model = load_model(layout, frame="enu")
     layout.registration_work.mkdir(parents=True, exist_ok=True)
-    settings = json.dumps({"register": scene.digest("build", "register"), "model": alignment["enu_from_model"]})
+    settings = json.dumps(
+        {"register": scene.digest("build", "register"), "features": cfg.features, "model": alignment["enu_from_model"]}
+    )
     sift, learned, learned_model = _feature_paths(cfg, layout)
     ctx = _Context(
         cfg=cfg, layout=layout, model=model, metric=metric, frame="enu" if metric else "model",
@@ -375,7 +391,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     n_propagated = _propagate(ctx, records)
     table = pd.DataFrame([to_row(i, r, ctx.frame) for i, r in records.items()], columns=TABLE_COLUMNS)
     write_parquet(layout.registration, table)
-    summary = _summary(ctx, records, table, n_propagated)
+    summary = {**_summary(ctx, records, table, n_propagated), "features_choice": choice.to_json()}
     write_json(layout.registration_report, summary)
     n_reg, refused = summary["registered"], summary["refused_by_acceptance_rule"]
     log.info(f"register: {n_reg}/{len(table)} historic images registered ({refused} refused by the acceptance rule)")

@@ -70,6 +70,38 @@ def heading_of(cam_from_world_rotation: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(axis[0], axis[1])) % 360)
 
 
+def heading_drift(model, manifest: pd.DataFrame, *, max_p90_deg: float) -> dict | None:
+    """How far the model's frames face from their recorded headings (the optical axis' azimuth, ENU, degrees).
+
+    Only frames with a recorded heading (``compass_deg``) count; the model must be in the ENU frame (the
+    known-pose mapper's). ``flagged``: the 90th percentile exceeds ``max_p90_deg``, i.e. the rig rotations drifted
+    (the bundle adjustment turned whole panoramas, as a weak GPS prior allows) and the model's headings are not
+    the recorded ones. None when no frame has both.
+    """
+    recorded = dict(zip(manifest["path"], manifest["compass_deg"], strict=True)) if "compass_deg" in manifest else {}
+    drift = {}
+    for image in model.images.values():
+        h = recorded.get(image.name)
+        if h is None or not np.isfinite(h) or not image.has_pose:
+            continue
+        got = heading_of(image.cam_from_world().rotation.matrix())
+        drift[image.name] = abs((got - float(h) + 180) % 360 - 180)
+    if not drift:
+        return None
+    d = np.array(list(drift.values()))
+    p90 = float(np.percentile(d, 90))
+    worst = sorted(drift, key=drift.get, reverse=True)[:5]
+    return {
+        "frames": len(d),
+        "median_deg": round(float(np.median(d)), 2),
+        "p90_deg": round(p90, 2),
+        "max_deg": round(float(d.max()), 2),
+        "bound_p90_deg": max_p90_deg,
+        "flagged": p90 > max_p90_deg,
+        "worst": {n: round(drift[n], 2) for n in worst},
+    }
+
+
 def heading_in_range(heading: float, rng: tuple[float, float], margin_deg: float) -> bool:
     """Whether ``heading`` lies in the (possibly wrapping) range ``rng`` grown by ``margin_deg`` each side."""
     lo, hi = rng

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from histscene.build.learned.choice import scene_choice
 from histscene.build.pipeline import StagePlan, build, plan
 from histscene.config import (
     ConfigError,
@@ -82,7 +83,8 @@ def configure_scene(
         cfg.build.register = dataclasses.replace(cfg.build.register, naive=True)
     if features:
         cfg.build.register = dataclasses.replace(cfg.build.register, features=features)
-        recon = "aliked-lightglue" if features == "aliked-lightglue" else "sift"  # SIFT tracks for sift+learned
+        # SIFT tracks for sift+learned; auto resolves both stages against the installed weights
+        recon = features if features in ("aliked-lightglue", "auto") else "sift"
         cfg.build.reconstruct = dataclasses.replace(cfg.build.reconstruct, features=recon)
     return cfg, SceneLayout(resolve_root(root) / cfg.name)
 
@@ -132,6 +134,11 @@ def build_scene(
     cfg, layout = configure_scene(scene, root=root, **overrides)
     t0 = time.perf_counter()
     print(f"histscene build {cfg.name} -> {layout.dir} (COLMAP's log: {layout.log.name} there; all of it here with -v)")
+    choice = scene_choice(cfg)
+    print(f"features: register {choice.register}" + (f" (auto; weights in {choice.weights_dir})" if
+          choice.requested_register == "auto" and choice.weights_installed else ""))  # fmt: skip
+    if choice.warning:
+        print(f"WARNING: {choice.warning}")
     results = build(cfg, layout, stages=stages, overwrite=overwrite, only=only, log_file=True)
     total = time.perf_counter() - t0
     print()
@@ -145,6 +152,18 @@ def build_scene(
 
         print()
         print(format_audit(read_json(layout.audit)))
+    if choice.warning:
+        print(f"\nWARNING: {choice.warning}")
+    heading = (
+        (read_json(layout.reconstruct_report).get("heading_check") or {}) if layout.reconstruct_report.exists() else {}
+    )
+    if heading.get("flagged"):
+        print(
+            f"\nWARNING: the contemporary model's frames face {heading['p90_deg']:.1f}° (p90 over {heading['frames']} "
+            f"frames) from their recorded headings, beyond the {heading['bound_p90_deg']:g}° bound "
+            "(build.reconstruct.known_poses.max_heading_drift_deg): the rig rotations drifted; see "
+            f"{layout.rel(layout.reconstruct_report)} heading_check"
+        )
     if layout.stats.exists():
         s = read_json(layout.stats)
         print()

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from histscene.build.learned.weights import WEIGHT_FILES, published, weight_paths
+from histscene.build.learned.weights import LEARNED_FILES, WEIGHT_FILES, published, weight_paths
 from histscene.build.matching import fundamental_inliers
 from histscene.config import RegisterConfig
 from histscene.features.base import CheckpointMismatch
@@ -48,14 +48,18 @@ class LearnedMatcher:
                 state = torch.load(paths[name], map_location="cpu", weights_only=True)
                 got = net.load_state_dict(state, strict=False)
             except Exception as exc:  # a truncated or foreign file
-                raise CheckpointMismatch(f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint ({exc})") from exc
+                raise CheckpointMismatch(
+                    f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint (sha256 {sha256_file(paths[name])}; the "
+                    f"published file's is {LEARNED_FILES[name].sha256}; reinstall with `histscene weights`): {exc}"
+                ) from exc
             # every parameter must come from the file; only buffers derived from them may be absent
             derived = {n for n, _ in net.named_buffers()}
             missing = [k for k in got.missing_keys if k not in derived]
             if missing or got.unexpected_keys:
                 raise CheckpointMismatch(
-                    f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint (missing {missing[:3]}, "
-                    f"unexpected {list(got.unexpected_keys)[:3]})"
+                    f"{paths[name]}: not a {WEIGHT_FILES[name]} checkpoint (sha256 {sha256_file(paths[name])}; the "
+                    f"published file's is {LEARNED_FILES[name].sha256}; reinstall with `histscene weights`): missing "
+                    f"{missing[:3]}, unexpected {list(got.unexpected_keys)[:3]}"
                 )
             net.eval().to(self.device)
         self.weights = {}
