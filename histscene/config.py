@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import types
 import typing
@@ -30,6 +31,23 @@ def check_choices(cls, values: dict, where: str) -> None:
     for key, choices in getattr(cls, "CHOICES", {}).items():
         if key in values and values[key] not in choices:
             raise ConfigError(f"{where}.{key} {values[key]!r} must be one of {', '.join(choices)}")
+
+
+def check_ranges(cls, values: dict, where: str) -> None:
+    """ConfigError naming ``where`` and the key when a number in ``values`` lies outside ``cls.RANGES``.
+
+    ``RANGES`` maps a field to (low, high, low_open): the value must be finite, ≥ low (> low when low_open)
+    and ≤ high (None: no bound).
+    """
+    for key, (low, high, low_open) in getattr(cls, "RANGES", {}).items():
+        if key not in values:
+            continue
+        v = values[key]
+        bad = not math.isfinite(v) or (v <= low if low_open else v < low) or (high is not None and v > high)
+        if bad:
+            rel = ">" if low_open else "≥"
+            span = f"{rel} {low:g}" + (f" and ≤ {high:g}" if high is not None else "")
+            raise ConfigError(f"{where}.{key} {v!r} must be a finite number {span}")
 
 
 @dataclass(kw_only=True)
@@ -218,19 +236,66 @@ class PropagationConfig:
 
 @dataclass(kw_only=True)
 class AcceptanceConfig:
-    """``[build.register.acceptance]``: the rule a PnP pose must pass to count as registered."""
+    """``[build.register.acceptance]``: the rule a PnP pose must pass to count as registered, and its tier.
+
+    The σ bounds apply to the calibrated σ (``[build.register.uncertainty]``, docs/REGISTRATION.md): a pose
+    within the exact bounds is tier ``exact``; one that passes every other rule but only the coarse bounds is
+    tier ``coarse``; beyond those it is refused.
+    """
 
     min_inliers: int = 30  # PnP inliers among the direct correspondences, at least
     min_inlier_ratio: float = 0.2  # inliers / direct 2-D/3-D correspondences, at least
     max_rmse_px: float = 3.0  # inliers' reprojection RMSE, px of the image the features were detected in
     min_focal_ratio: float = 0.3  # focal length / long image side, at least
     max_focal_ratio: float = 10.0  # focal length / long image side, at most
-    max_centre_std_m: float = 1.0  # camera-centre standard deviation from the refinement, m (metric scenes)
-    max_rotation_std_deg: float = 1.0  # rotation standard deviation from the refinement, degrees
+    max_centre_std_m: float = 1.0  # tier exact: calibrated camera-centre σ at most, m (metric scenes)
+    max_rotation_std_deg: float = 1.0  # tier exact: calibrated rotation σ at most, degrees
+    coarse_max_centre_std_m: float = 3.0  # tier coarse: calibrated camera-centre σ at most, m (metric scenes)
+    coarse_max_rotation_std_deg: float = 3.0  # tier coarse: calibrated rotation σ at most, degrees
     min_depth_spread: float = 0.05  # (p90 - p10) / median inlier depth, at least (below: focal ~ distance)
     max_height_m: float = 120.0  # camera height above the scene's ground (ENU z), m, at most (metric scenes)
     min_height_m: float = -5.0  # camera height above the scene's ground, m, at least (metric scenes)
     max_elevation_deg: float = 60.0  # optical axis above the horizon, degrees, at most (metric scenes)
+
+    RANGES: ClassVar[dict] = {
+        "max_centre_std_m": (0.0, None, True),
+        "max_rotation_std_deg": (0.0, None, True),
+        "coarse_max_centre_std_m": (0.0, None, True),
+        "coarse_max_rotation_std_deg": (0.0, None, True),
+    }
+
+    def __post_init__(self) -> None:
+        self.check_values(vars(self), "build.register.acceptance")
+
+    @classmethod
+    def check_values(cls, values: dict, where: str) -> None:
+        """ConfigError naming ``where`` when a coarse bound is tighter than the exact one."""
+        for exact in ("max_centre_std_m", "max_rotation_std_deg"):
+            coarse = f"coarse_{exact}"
+            lo = values.get(exact, cls.__dataclass_fields__[exact].default)
+            hi = values.get(coarse, cls.__dataclass_fields__[coarse].default)
+            if hi < lo:
+                raise ConfigError(
+                    f"{where}.{coarse} {hi!r} must be ≥ {exact} {lo!r} "
+                    "(the coarse tier holds what the exact one does not)"
+                )
+
+
+@dataclass(kw_only=True)
+class UncertaintyConfig:
+    """``[build.register.uncertainty]``: the calibrated σ of a registered pose (histscene/build/uncertainty.py)."""
+
+    bootstrap_samples: int = 32  # re-solves of the pose on inliers resampled with replacement (< 2: none)
+    seed: int = 0  # seed of the resampling (sample b's PnP-RANSAC: seed + b)
+    alignment: bool = True  # add the spread of the GPS alignment (alignment.json -> bootstrap), metric scenes
+    centre_inflation: float = 1.25  # calibrated centre σ = this × the combined spread (demo fit, REGISTRATION.md)
+    rotation_inflation: float = 1.25  # calibrated rotation σ = this × the combined spread (demo fit, REGISTRATION.md)
+
+    RANGES: ClassVar[dict] = {
+        "bootstrap_samples": (0, 10000, False),
+        "centre_inflation": (0.0, 100.0, True),
+        "rotation_inflation": (0.0, 100.0, True),
+    }
 
 
 PREPROCESS_MODES = ("none", "clahe", "gamma", "gamma+clahe")  # build.register.preprocess
@@ -263,6 +328,7 @@ class RegisterConfig:
     guided: GuidedConfig = field(default_factory=GuidedConfig)
     propagation: PropagationConfig = field(default_factory=PropagationConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     learned: LearnedConfig = field(default_factory=LearnedConfig)
 
     CHOICES: ClassVar[dict] = {
@@ -461,6 +527,9 @@ def from_dict(cls, data: dict, where: str = "config"):
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(fields)}")
     kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()}
     check_choices(cls, kwargs, where)
+    check_ranges(cls, kwargs, where)
+    if hasattr(cls, "check_values"):
+        cls.check_values(kwargs, where)
     missing = [
         n
         for n, f in fields.items()

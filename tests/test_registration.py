@@ -164,8 +164,8 @@ def test_acceptance_rule_refuses_each_failure_reason():
         "inlier ratio": {"inlier_ratio": 0.05},
         "RMSE": {"reproj_rmse_px": 9.0},
         "focal": {"focal_px": 50.0},
-        "rotation uncertain": {"rotation_std_deg": 3.0},
-        "centre uncertain": {"centre_std_m": 4.0},
+        "rotation uncertain": {"rotation_std_deg": 5.0},  # beyond the coarse tier's 3°
+        "centre uncertain": {"centre_std_m": 4.0},  # beyond the coarse tier's 3 m
         "weak perspective": {"depth_spread": 0.01},
     }
     for word, change in cases.items():
@@ -173,9 +173,11 @@ def test_acceptance_rule_refuses_each_failure_reason():
         assert len(reasons) == 1 and word in reasons[0], (word, reasons)
     # a distant view's centre σ is also given relative to its distance, so a reader sees why it is uncertain
     reasons = acceptance(
-        Registration(**{**good, "centre_std_m": 2.0, "distance_m": 80.0}), cfg, metric=True, ground_z=0.0
+        Registration(**{**good, "centre_std_m": 4.0, "distance_m": 80.0}), cfg, metric=True, ground_z=0.0
     )
-    assert reasons == ["camera centre uncertain (σ 2.00 m, 2.5 % of its 80 m distance > 1.0 m)"]
+    assert reasons == [
+        "camera centre uncertain (σ 4.00 m, 5.0 % of its 80 m distance > 3.0 m, the coarse tier's bound)"
+    ]
     below = _look(np.array([0.0, 0, -20.0]), np.array([0.0, 10, -20.0]))
     bad = {**good, "qvec_wxyz": below.qvec_wxyz.tolist(), "tvec": below.translation.tolist()}
     assert any("above the ground" in r for r in acceptance(Registration(**bad), cfg, metric=True, ground_z=0.0))

@@ -8,7 +8,8 @@ height offset is fixed by the GPS altitude (``use_altitude``) or by the assumed 
 full 3-D Sim3 to (lat, lon, alt) instead.
 
 Writes ``alignment.json`` (``enu_from_model``: x_enu = s R x_model + t; residuals in metres; inliers; the
-quality gate; ``metric``) and the transformed model to ``sfm/model_enu``. A scene without enough GPS, or whose
+quality gate; ``metric``; ``bootstrap``: the fit re-done on resampled GPS inliers, for the calibrated σ of the
+registered poses) and the transformed model to ``sfm/model_enu``. A scene without enough GPS, or whose
 alignment fails the gate, is marked non-metric: its model is copied unchanged and every later number is in
 model units.
 """
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from histscene.build.ingest import read_manifest
+from histscene.build.uncertainty import bootstrap_alignment
 from histscene.config import SceneConfig
 from histscene.geometry import (
     Sim3,
@@ -37,6 +39,8 @@ from histscene.io import load_model
 from histscene.layout import SceneLayout, read_json, write_json
 
 log = logging.getLogger("histscene.align")
+
+ALIGN_BOOTSTRAP_SAMPLES = 64  # resamplings of the GPS fit for its own spread (alignment.json -> bootstrap)
 
 
 def fit_gravity_sim3(
@@ -147,6 +151,20 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         }
         metric = gate["inliers_ok"] and gate["residual_ok"]
         report["quality_gate"] = gate
+        if metric:
+            # the fit's own spread: re-fitted on resamplings of its GPS inliers (uncertainty.py, the calibrated σ)
+            heights = targets_a[:, 2] if fix is None else fix
+            deltas = bootstrap_alignment(
+                centres_a[inliers], np.array(rots)[inliers], targets_a[inliers], heights[inliers], sim,
+                samples=ALIGN_BOOTSTRAP_SAMPLES, seed=0,
+            )  # fmt: skip
+            report["bootstrap"] = {
+                "what": "enu'_from_enu: the alignment re-fitted on GPS inliers resampled with replacement, "
+                "composed with the inverse of enu_from_model",
+                "samples": len(deltas),
+                "seed": 0,
+                "deltas": [d.to_dict() for d in deltas],
+            }
         if not metric:
             report["reason"] = "alignment failed its quality gate: scene is non-metric (model units)"
             log.warning(f"align: {report['reason']} ({gate})")
@@ -171,7 +189,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             f"align: {report['inliers']}/{n_gps} GPS positions agree; horizontal residual median {r['median']:.2f} m, "
             f"p90 {r['p90']:.2f} m; scale {sim.scale:.4f} m per model unit"
         )
-    return {k: v for k, v in report.items() if k != "per_image_residual_m"}
+    return {k: v for k, v in report.items() if k not in ("per_image_residual_m", "bootstrap")}
 
 
 def read_alignment(layout: SceneLayout) -> dict:

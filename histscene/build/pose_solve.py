@@ -2,8 +2,10 @@
 matching, refinement of (pose, f, cx, cy), and the acceptance rule; the per-photo record they fill in.
 
 A pose is accepted only if it passes every documented check (``RegisterConfig``): enough PnP inliers, inlier
-ratio, inlier reprojection RMSE, a plausible focal length, the camera not below ground nor absurdly high, and
-its view direction not pointing at the sky. A failure stays a failure: its pose columns are NaN.
+ratio, inlier reprojection RMSE, a plausible focal length, strong enough perspective, the camera not below
+ground nor absurdly high, its view direction not pointing at the sky, and its calibrated σ (uncertainty.py)
+within the coarse bounds; its tier is ``exact`` within the exact σ bounds, else ``coarse``. A failure stays a
+failure: its pose columns are NaN.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ import numpy as np
 import pycolmap
 
 from histscene.build.refine import refine_pose_intrinsics
+from histscene.build.uncertainty import calibrated_sigma
 from histscene.config import RegisterConfig
-from histscene.geometry import Pose
+from histscene.geometry import Pose, Sim3
 
 
 @dataclass(kw_only=True)
@@ -55,6 +58,10 @@ class Registration:
     centre_std_m: float | None = None  # camera-centre standard deviation from the refinement, model units
     rotation_std_deg: float | None = None  # rotation standard deviation from the refinement, degrees
     focal_std_px: float | None = None  # focal-length standard deviation from the refinement, px
+    sigma_center_m: float | None = None  # calibrated camera-centre σ (uncertainty.py), model units (m in ENU)
+    sigma_rotation_deg: float | None = None  # calibrated rotation σ (uncertainty.py), degrees
+    sigma_terms: dict | None = None  # the spreads the calibrated σ combines: covariance, bootstrap, alignment
+    tier: str | None = None  # exact | coarse: which σ bounds of the acceptance rule a registered pose meets
     depth_spread: float | None = None  # (p90 - p10) / median of the inliers' depths
     distance_m: float | None = None  # median inlier depth along the optical axis, model units
     extract_seconds: float | None = None  # feature extraction time, s
@@ -132,12 +139,17 @@ def acceptance(result: Registration, cfg: RegisterConfig, *, metric: bool, groun
             f"weak perspective: the inliers' depths span {100 * r.depth_spread:.1f} % of their distance "
             f"(< {100 * rule.min_depth_spread:.0f} %), so focal length and distance cannot be told apart"
         )
-    if _or(r.rotation_std_deg, 0) > rule.max_rotation_std_deg:
-        reasons.append(f"rotation uncertain (σ {r.rotation_std_deg:.2f}° > {rule.max_rotation_std_deg}°)")
-    if metric and _or(r.centre_std_m, 0) > rule.max_centre_std_m:
+    centre_sigma, rotation_sigma = pose_sigma(r)
+    if _or(rotation_sigma, 0) > rule.coarse_max_rotation_std_deg:
+        bound = rule.coarse_max_rotation_std_deg
+        reasons.append(f"rotation uncertain (σ {rotation_sigma:.2f}° > {bound}°, the coarse tier's bound)")
+    if metric and _or(centre_sigma, 0) > rule.coarse_max_centre_std_m:
         d = _or(r.distance_m, np.nan)
-        of = f", {100 * r.centre_std_m / d:.1f} % of its {d:.0f} m distance" if d > 0 else ""
-        reasons.append(f"camera centre uncertain (σ {r.centre_std_m:.2f} m{of} > {rule.max_centre_std_m} m)")
+        of = f", {100 * centre_sigma / d:.1f} % of its {d:.0f} m distance" if d > 0 else ""
+        reasons.append(
+            f"camera centre uncertain (σ {centre_sigma:.2f} m{of} > {rule.coarse_max_centre_std_m} m, "
+            "the coarse tier's bound)"
+        )
     if metric:
         height = pose.centre[2] - ground_z
         if not rule.min_height_m <= height <= rule.max_height_m:
@@ -146,6 +158,24 @@ def acceptance(result: Registration, cfg: RegisterConfig, *, metric: bool, groun
         if elevation > rule.max_elevation_deg:
             reasons.append(f"looks {elevation:.0f}° above the horizon")
     return reasons
+
+
+def pose_sigma(r: Registration) -> tuple[float | None, float | None]:
+    """(centre σ, rotation σ) the rule judges: the calibrated σ, or the refinement's where none was made."""
+    return _or(r.sigma_center_m, r.centre_std_m), _or(r.sigma_rotation_deg, r.rotation_std_deg)
+
+
+def tier(result: Registration, cfg: RegisterConfig, *, metric: bool) -> str:
+    """``exact`` when the pose's σ (:func:`pose_sigma`) is within the exact bounds, else ``coarse``.
+
+    For a pose that :func:`acceptance` accepts (so within the coarse bounds); a σ not known (None, NaN)
+    does not count against the pose, as in the rule. The centre σ counts only in metric scenes.
+    """
+    rule = cfg.acceptance
+    centre, rotation = pose_sigma(result)
+    rotation_ok = not _or(rotation, 0) > rule.max_rotation_std_deg
+    centre_ok = not metric or not _or(centre, 0) > rule.max_centre_std_m
+    return "exact" if rotation_ok and centre_ok else "coarse"
 
 
 def pnp(pts2d: np.ndarray, pts3d: np.ndarray, w: int, h: int, cfg: RegisterConfig):
@@ -215,6 +245,7 @@ def solve_pose(
     ground_z: float,
     keep: dict | None = None,
     desc: np.ndarray | None = None,
+    alignment: list[Sim3] | None = None,
 ) -> Registration:
     """PnP-RANSAC with unknown focal, guided matching, refinement of (pose, f, cx, cy), the acceptance rule.
 
@@ -222,7 +253,8 @@ def solve_pose(
     indices and pids (K,) point3D ids of the 2-D/3-D correspondences; ``index``: has ``xyz`` (point3D id -> (3,)
     position) and, for guided matching, ``guided_match`` (a PointIndex); ``rec`` is updated and returned. The
     inlier count and ratio the rule judges are those of the direct matches (before guided matching), so that
-    guided matching cannot make a chance pose look supported.
+    guided matching cannot make a chance pose look supported. ``alignment``: the align stage's resampled
+    transforms (uncertainty.read_alignment_deltas) for the calibrated σ's alignment term (None: none).
     """
     w, h = rec.width, rec.height
     q, pids = np.asarray(q, int), np.asarray(pids, int)
@@ -259,6 +291,14 @@ def solve_pose(
         if cfg.refine_principal_point and not cfg.naive and converged:
             pose, focal, cx, cy = ref.pose, ref.focal_px, ref.cx, ref.cy
         centre_std, rot_std, focal_std = ref.centre_std_m, ref.rotation_std_deg, ref.focal_std_px
+    if mask.sum() >= 12 and direct_inliers >= cfg.acceptance.min_inliers:
+        # the calibrated σ (bootstrap re-solves: the costly part) only where the inlier count can pass the rule
+        sigma = calibrated_sigma(
+            pts2d[mask], pts3d[mask], pose, focal, w, h, cfg.uncertainty, covariance=(centre_std, rot_std),
+            alignment=alignment if cfg.uncertainty.alignment and metric else None, pp_prior_frac=cfg.pp_prior_frac,
+        )  # fmt: skip
+        rec.sigma_center_m, rec.sigma_rotation_deg = sigma.centre_m, sigma.rotation_deg
+        rec.sigma_terms = sigma.to_json()
     err = reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask])
     depth = pose.transform(pts3d[mask])[:, 2]
     spread = float(np.subtract(*np.percentile(depth, [90, 10])) / np.median(depth)) if mask.sum() >= 6 else 0.0
@@ -283,4 +323,5 @@ def solve_pose(
         rec.status = "refused"
     else:
         rec.status = "registered"
+        rec.tier = tier(rec, cfg, metric=metric)
     return rec

@@ -26,6 +26,7 @@ def propagate(
     *,
     metric: bool,
     ground_z: float,
+    alignment: list | None = None,
 ) -> int:
     """Joint registration: photos not registered directly, through historic photos that are.
 
@@ -36,6 +37,7 @@ def propagate(
     ``cfg.propagation.rounds`` rounds (a photo registered in one round can anchor others in the next).
     Updates ``records`` and ``keeps`` in place; returns the number of photos newly registered. The record's
     ``provenance`` says ``reached: through historic`` and lists the photos ``via`` which its tracks came.
+    ``alignment``: as for :func:`histscene.build.pose_solve.solve_pose`.
     """
     added = 0
     for round_no in range(1, cfg.propagation.rounds + 1):
@@ -77,8 +79,9 @@ def propagate(
             )  # fmt: skip
             probe: dict = {}
             rec = solve_pose(
-                rec, t["kp"], arr[:, 0], arr[:, 1], index, cfg, metric=metric, ground_z=ground_z, keep=probe
-            )
+                rec, t["kp"], arr[:, 0], arr[:, 1], index, cfg,
+                metric=metric, ground_z=ground_z, keep=probe, alignment=alignment,
+            )  # fmt: skip
             rec.direct_correspondences = n_direct
             rec.via = via
             if rec.status == "registered":
@@ -86,7 +89,7 @@ def propagate(
                 support = direct_support(rec, t, index, cfg)
                 rec.direct_inliers = support
                 if support < cfg.propagation.min_direct_inliers:
-                    rec.status = "refused"
+                    rec.status, rec.tier = "refused", None
                     rec.failure_reason = (
                         f"refused: only {support} of its direct 2D-3D matches agree with the pose reached through "
                         f"historic photos (need ≥ {cfg.propagation.min_direct_inliers})"

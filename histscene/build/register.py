@@ -13,6 +13,7 @@ the table ``registration/historic.parquet`` is written at the end.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import time
@@ -30,6 +31,7 @@ from histscene.build.point_index import PointIndex
 from histscene.build.pose_solve import Registration, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
 from histscene.build.sift import feature_stream, historic_features, sift_max_side
+from histscene.build.uncertainty import read_alignment_deltas
 from histscene.config import RegisterConfig, SceneConfig
 from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout, read_json, write_json, write_parquet
@@ -37,6 +39,7 @@ from histscene.layout import SceneLayout, read_json, write_json, write_parquet
 log = logging.getLogger("histscene.register")
 
 POSE_CONVENTION = "cam_from_world, OpenCV axes, quaternion (w, x, y, z)"
+TIERS = ("exact", "coarse")  # registration tiers (pose_solve.tier), finest first
 
 
 def register_image(
@@ -49,13 +52,15 @@ def register_image(
     keep: dict | None = None,
     features: tuple[np.ndarray, np.ndarray] | None = None,
     size: tuple[int, int] | None = None,
+    alignment: list | None = None,
 ) -> Registration:
     """Register one historic image; returns the per-image record (status, pose, intrinsics, counts).
 
     ``grey`` (H, W) uint8, or None when its ``features`` (kp, desc from :func:`historic_features`) and
     ``size`` (width, height) are given. ``keep``: filled with the photo's features (``kp`` (N, 2), ``desc``
     (N, 128)) and, when a pose was found, its PnP inlier correspondences (``inlier_q`` feature indices,
-    ``inlier_pid`` point3D ids), for :func:`histscene.build.propagation.propagate`.
+    ``inlier_pid`` point3D ids), for :func:`histscene.build.propagation.propagate`. ``alignment``: the align
+    stage's resampled transforms, for the calibrated σ (:func:`histscene.build.pose_solve.solve_pose`).
     """
     if features is None:
         h, w = grey.shape
@@ -79,14 +84,16 @@ def register_image(
     else:
         raise ValueError(f"build.register.matching {cfg.matching!r} must be global or retrieval")
     rec.num_matches = stats["after_ratio"]
-    return solve_pose(rec, kp, q, pids, index, cfg, metric=metric, ground_z=ground_z, keep=keep, desc=desc)
+    return solve_pose(
+        rec, kp, q, pids, index, cfg, metric=metric, ground_z=ground_z, keep=keep, desc=desc, alignment=alignment
+    )
 
 
 TABLE_COLUMNS = [
     "image_id", "status", "failure_reason", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "frame", "camera_model",
     "width", "height", "params", "focal_px", "intrinsics_origin", "num_features", "num_matches",
     "num_correspondences", "num_inliers", "inlier_ratio", "reproj_rmse_px", "centre_std_m", "rotation_std_deg",
-    "provenance", "seconds",
+    "sigma_center_m", "sigma_rotation_deg", "tier", "provenance", "seconds",
 ]  # fmt: skip
 
 
@@ -120,6 +127,9 @@ def to_row(image_id: str, rec: Registration, frame: str) -> dict:
         "reproj_rmse_px": value(rec.reproj_rmse_px, np.nan),
         "centre_std_m": value(rec.centre_std_m, np.nan),
         "rotation_std_deg": value(rec.rotation_std_deg, np.nan),
+        "sigma_center_m": value(rec.sigma_center_m, np.nan),
+        "sigma_rotation_deg": value(rec.sigma_rotation_deg, np.nan),
+        "tier": rec.tier if registered else None,
         "provenance": json.dumps(value(rec.provenance, {})),
         "seconds": value(rec.seconds, np.nan),
     }  # fmt: skip
@@ -130,7 +140,9 @@ def to_row(image_id: str, rec: Registration, frame: str) -> dict:
 FEATURES = ("sift", "aliked-lightglue", "sift+aliked-lightglue")
 
 
-def register_learned(path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float) -> Registration:
+def register_learned(
+    path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float, alignment: list | None = None
+) -> Registration:
     """Register one historic photo with learned features (histscene.build.learned); the record as for SIFT."""
     from histscene.build.learned import correspondences
 
@@ -152,7 +164,9 @@ def register_learned(path, frames, matcher, cfg: RegisterConfig, *, metric: bool
     points = SimpleNamespace(xyz=dict(enumerate(xyz)))
     # learned keypoints and triangulated points: the RMSE bound of [build.register.learned]
     rule = dataclasses.replace(cfg, acceptance=dataclasses.replace(cfg.acceptance, max_rmse_px=cfg.learned.max_rmse_px))
-    return solve_pose(rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z)
+    return solve_pose(
+        rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z, alignment=alignment
+    )
 
 
 def method_description(cfg: RegisterConfig, features: str | None = None) -> str:
@@ -192,6 +206,7 @@ class _Context:
     sift: bool  # SIFT registration against the model's SIFT tracks
     learned: bool  # learned registration (alone or where SIFT fails)
     learned_model: bool  # the model's tracks are learned features
+    alignment: list = dataclasses.field(default_factory=list)  # resampled ENU transforms (calibrated σ)
     index: PointIndex | None = None
     matcher: object | None = None  # histscene.build.learned.LearnedMatcher
     frames: object | None = None  # histscene.build.learned.ContemporaryFrames
@@ -264,13 +279,15 @@ def _register_one(ctx: _Context, row, features) -> Registration:
         kp, desc, w, h, extract_s = next(features)
         keep: dict = {}
         rec = register_image(None, ctx.index, cfg, metric=ctx.metric, ground_z=ctx.ground_z, keep=keep,
-                             features=(kp, desc), size=(w, h))  # fmt: skip
+                             features=(kp, desc), size=(w, h), alignment=ctx.alignment)  # fmt: skip
         rec.extract_seconds = extract_s
         rec.features = "sift"
         save_keep(work / f"{row.image_id}.npz", keep)
     if ctx.learned and (rec is None or rec.status != "registered"):
         sift_rec = rec
-        rec = register_learned(path, ctx.frames, ctx.matcher, cfg, metric=ctx.metric, ground_z=ctx.ground_z)
+        rec = register_learned(
+            path, ctx.frames, ctx.matcher, cfg, metric=ctx.metric, ground_z=ctx.ground_z, alignment=ctx.alignment
+        )
         rec.features = "aliked-lightglue"
         if sift_rec is not None:  # what SIFT found first (sift+aliked-lightglue)
             rec.sift_attempt = {k: getattr(sift_rec, k) for k in ("status", "failure_reason", "num_inliers")}
@@ -313,7 +330,7 @@ def _propagate(ctx: _Context, records: dict[str, Registration]) -> int:
         ctx.index = PointIndex.build(ctx.model, ctx.layout.database)
     before = {i: r.status for i, r in records.items()}
     t0 = time.perf_counter()
-    n = propagate(keeps, records, ctx.index, cfg, metric=ctx.metric, ground_z=ctx.ground_z)
+    n = propagate(keeps, records, ctx.index, cfg, metric=ctx.metric, ground_z=ctx.ground_z, alignment=ctx.alignment)
     for image_id, rec in records.items():
         if before[image_id] != "registered" and rec.status == "registered":
             rec.provenance = {
@@ -346,6 +363,7 @@ def _summary(ctx: _Context, records: dict[str, Registration], table: pd.DataFram
         "naive": cfg.naive,
         "features": "sift" if cfg.naive else cfg.features,
         "registered_by_features": dict(Counter(r.features or "sift" for r in registered)),
+        "registered_by_tier": {t: sum(r.tier == t for r in registered) for t in TIERS},
         "learned_weights": ctx.matcher.weights if ctx.matcher is not None else None,
         "through_historic": n_propagated,
         "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,
@@ -362,11 +380,15 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     metric = bool(alignment["metric"])
     model = load_model(layout, frame="enu")
     layout.registration_work.mkdir(parents=True, exist_ok=True)
-    settings = json.dumps({"register": scene.digest("build", "register"), "model": alignment["enu_from_model"]})
+    spread = hashlib.sha256(json.dumps(alignment.get("bootstrap"), sort_keys=True).encode()).hexdigest()[:12]
+    settings = json.dumps(
+        {"register": scene.digest("build", "register"), "model": alignment["enu_from_model"], "alignment": spread}
+    )
     sift, learned, learned_model = _feature_paths(cfg, layout)
     ctx = _Context(
         cfg=cfg, layout=layout, model=model, metric=metric, frame="enu" if metric else "model",
         ground_z=ground_height(model), settings=settings, sift=sift, learned=learned, learned_model=learned_model,
+        alignment=read_alignment_deltas(alignment),
     )  # fmt: skip
     records, pending = _resume(ctx, read_manifest(layout, "historic"), overwrite)
     if any(layout.abs(row.path).exists() for row in pending):

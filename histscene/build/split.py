@@ -2,7 +2,8 @@
 
 - test = historic images with a validated pose: the images accepted in review when a decisions file exists
   (``histscene validate-poses`` / ``histscene review``), otherwise every registered image — and the files say
-  which rule was used;
+  which rule was used; poses of both registration tiers (``exact``, ``coarse``) are test queries, each with its
+  calibrated σ and tier in ``gt/test.json`` (the evaluator judges a query only at thresholds ≥ k·σ);
 - train = the other historic images (unpaired samples for domain adaptation);
 - targets = the contemporary images kept by the target filter when it has run, otherwise all of them.
 """
@@ -12,12 +13,13 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 
 import pandas as pd
 
 from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
-from histscene.build.register import POSE_CONVENTION, read_registration
+from histscene.build.register import POSE_CONVENTION, TIERS, read_registration
 from histscene.config import SceneConfig
 from histscene.layout import SceneLayout, write_json
 
@@ -30,6 +32,23 @@ def _accepted_ids(layout: SceneLayout) -> list[str] | None:
     except ImportError:
         return None
     return accepted_ids(layout)
+
+
+def _sigma_fields(row) -> dict:
+    """A query's ``sigma_center_m``, ``sigma_rotation_deg`` and ``tier`` from its registration-table row.
+
+    Only finite σ are written (a table from before the calibrated σ has none: the query is then judged at every
+    threshold, docs/EVALUATION.md); a tier is written only with both of its σ.
+    """
+    out = {}
+    for key in ("sigma_center_m", "sigma_rotation_deg"):
+        v = getattr(row, key, None)
+        if v is not None and math.isfinite(float(v)) and float(v) >= 0:
+            out[key] = float(v)
+    tier = getattr(row, "tier", None)
+    if tier in TIERS and len(out) == 2:
+        out["tier"] = tier
+    return out
 
 
 def _targets(layout: SceneLayout, contemporary: pd.DataFrame) -> tuple[list[str], str]:
@@ -69,14 +88,17 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     targets, how_targets = _targets(layout, contemporary)
 
     metric = bool(alignment["metric"])
-    queries = {}
+    queries, tiers = {}, {}
     for r in registered[registered["image_id"].isin(test)].itertuples():
-        queries[f"{scene.name}/{r.image_id}"] = {
+        query = {
             "qvec_wxyz": [r.qw, r.qx, r.qy, r.qz],
             "tvec": [r.tx, r.ty, r.tz],
             "camera": {"model": r.camera_model, "width": int(r.width), "height": int(r.height),
                        "params": json.loads(r.params)},
         }  # fmt: skip
+        query.update(_sigma_fields(r))
+        queries[f"{scene.name}/{r.image_id}"] = query
+        tiers[r.image_id] = query.get("tier")
     version = hashlib.sha256(json.dumps(queries, sort_keys=True).encode()).hexdigest()[:12]
     gt = {
         "format": "histscene-gt/1",
@@ -100,6 +122,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
             "test": test,
             "train": train,
             "targets": targets,
+            "test_tiers": {i: tiers.get(i) for i in test},
             "how": {"test": how_test, "train": "historic images not in test", "targets": how_targets},
         },
     )
@@ -111,6 +134,8 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         "test": len(test),
         "train": len(train),
         "targets": len(targets),
+        "test_by_tier": {t: sum(v == t for v in tiers.values()) for t in TIERS}
+        | {"none": sum(v is None for v in tiers.values())},
         "metric": metric,
         "test_rule": how_test,
     }

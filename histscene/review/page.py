@@ -21,6 +21,9 @@ CARD_FIELDS = (
 )  # fmt: skip
 
 
+REGISTRATION_FIELDS = ("tier", "sigma_center_m", "sigma_rotation_deg")  # from registration/historic.parquet
+
+
 def _clean(v):
     if isinstance(v, float) and math.isnan(v):
         return None
@@ -54,8 +57,14 @@ def page_data(layout: SceneLayout) -> dict:
         doc = dec.empty(layout.name)
     not_registered = []
     if layout.registration.exists():
-        reg = pd.read_parquet(layout.registration, columns=["image_id", "status"])
+        reg = pd.read_parquet(layout.registration)
         not_registered = sorted(reg.loc[reg["status"] != "registered", "image_id"].astype(str))
+        # the registration tier and calibrated σ of each pose (absent in tables from before tiers)
+        by_id = reg.set_index(reg["image_id"].astype(str))
+        for card in cards:
+            row = by_id.loc[card["image_id"]] if card["image_id"] in by_id.index else None
+            for k in REGISTRATION_FIELDS:
+                card[k] = _clean(row[k]) if row is not None and k in by_id.columns else None
     renderer = ", ".join(sorted(set(table["renderer"].dropna().astype(str)))) or "none"
     return {"scene": layout.name, "renderer": renderer, "cards": cards, "decisions": doc,
             "not_registered": not_registered}  # fmt: skip

@@ -30,6 +30,28 @@ def _md(v) -> str:
     return str(v).replace("|", "\\|").replace("\n", " ")
 
 
+def _tier_lines(splits: dict | None) -> list[str]:
+    """The test set by registration tier (splits.json -> test_tiers; none for splits written before tiers)."""
+    tiers = (splits or {}).get("test_tiers")
+    if not tiers:
+        return []
+    n = {t: sum(v == t for v in tiers.values()) for t in ("exact", "coarse")}
+    none = sum(v is None for v in tiers.values())
+    return [
+        "## Ground-truth tiers (test images)",
+        "",
+        "| exact | coarse | no σ |",
+        "|---:|---:|---:|",
+        f"| {n['exact']} | {n['coarse']} | {none} |",
+        "",
+        "Each test pose carries a calibrated σ (`sigma_center_m`, metres in ENU; `sigma_rotation_deg`) in "
+        "`gt/test.json`. `exact`: σ within the exact bounds of `[build.register.acceptance]` (1 m, 1° by default); "
+        "`coarse`: within the coarse ones. The evaluator judges a query only at thresholds of at least 3σ "
+        "(docs/REGISTRATION.md, docs/EVALUATION.md).",
+        "",
+    ]
+
+
 def render_card(scene: SceneConfig, layout: SceneLayout) -> str:
     """The card's Markdown text."""
     df = _manifests(layout)
@@ -54,6 +76,7 @@ def render_card(scene: SceneConfig, layout: SceneLayout) -> str:
         "",
         ("Test-set rule: " + how) if how else "Splits not built yet (`histscene build`): test/training unknown.",
         "",
+        *_tier_lines(splits),
         "## Images per source and licence",
         "",
         "| source | role | licence | images |",
