@@ -7,9 +7,11 @@ Usage::
 Reads a built demo under ``ROOT/demo`` (``--build``, or no build there yet: runs ``histscene build demo --root
 ROOT`` first, default config). For every historic photo with a pose (registered, or refused by the acceptance
 rule) it compares the pose with ``demo_truth/cameras.parquet`` in ENU: centre error (m, 3-D distance) and
-rotation error (°, geodesic angle). Per tier (``exact``, ``coarse``) and for the refused poses by view kind:
+rotation error (°, geodesic angle), and the same after the audit's best-fit Sim3 of the model onto the truth
+(the registration's error alone). Per tier (``exact``, ``coarse``) and for the refused poses by view kind:
 
-- stated σ (calibrated and raw) against the true error's quantiles, and the error / σ ratio;
+- the published σ (``sigma_*``, with the GPS alignment's term) against the ENU error, and the σ within the
+  model (``model_sigma_*``, what the tiers judge) against the error after the Sim3; the raw covariance too;
 - the share of poses whose 2σ interval covers the true error (centre, rotation, both), calibrated and raw;
 - whether any accepted pose's σ is beyond its tier's bound, and how many true errors exceed the bound;
 - false registrations at the audit's (5°, 2 m) and poses whose error exceeds 3σ;
@@ -33,10 +35,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from histscene.build.audit import BEST_FIT_INLIER_M
+from histscene.build.ingest import read_manifest
 from histscene.build.pose_solve import Registration, acceptance, tier
 from histscene.build.register import ground_height
 from histscene.config import get_scene_config
-from histscene.geometry import Pose, rotation_angle_deg
+from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3, rotation_angle_deg
 from histscene.io import load_model
 from histscene.layout import SceneLayout, read_json, write_json
 
@@ -53,6 +57,10 @@ def _q(v) -> dict:
     return {"n": int(len(v)), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "max": float(v.max())}
 
 
+def _nan(v) -> float:
+    return np.nan if v is None else float(v)
+
+
 def _rule(cfg, rec: Registration):
     """The acceptance rule the record was judged by (learned features: their RMSE bound)."""
     if rec.features == "aliked-lightglue":
@@ -61,13 +69,19 @@ def _rule(cfg, rec: Registration):
     return cfg
 
 
-def _uninflated(terms: dict) -> tuple[float, float]:
-    """sqrt(max(covariance, bootstrap)² + alignment²) per component, before the inflation."""
+def _uninflated(terms: dict, *, alignment: bool) -> tuple[float, float]:
+    """sqrt(max(covariance, bootstrap)² + alignment²) per component before the inflation (no alignment term:
+    the σ within the model)."""
     out = []
     for k in ("centre_m", "rotation_deg"):
         photo = max(terms.get("covariance", {}).get(k, np.nan), terms.get("bootstrap", {}).get(k, -np.inf))
-        out.append(float(np.hypot(photo, terms.get("alignment", {}).get(k, 0.0))))
+        out.append(float(np.hypot(photo, terms.get("alignment", {}).get(k, 0.0) if alignment else 0.0)))
     return out[0], out[1]
+
+
+def _coverage(err_c, sig_c, err_r, sig_r) -> dict:
+    c, r = err_c <= 2 * sig_c, err_r <= 2 * sig_r
+    return {"centre": float(c.mean()), "rotation": float(r.mean()), "both": float((c & r).mean())}
 
 
 def _group(rows: list[dict], bound: tuple[float, float] | None) -> dict:
@@ -80,47 +94,59 @@ def _group(rows: list[dict], bound: tuple[float, float] | None) -> dict:
         "n": len(every),
         "n_with_calibrated_sigma": len(df),
         "image_ids": every.image_id.tolist(),
-        "stated_sigma_centre_m": _q(df.sigma_c),
-        "stated_sigma_rotation_deg": _q(df.sigma_r),
-        "raw_sigma_centre_m": _q(df.raw_c),
-        "raw_sigma_rotation_deg": _q(df.raw_r),
-        "true_error_centre_m": _q(df.err_c),
-        "true_error_rotation_deg": _q(df.err_r),
-        "error_over_sigma_centre": _q(df.err_c / df.sigma_c),
-        "error_over_sigma_rotation": _q(df.err_r / df.sigma_r),
-        "coverage_2sigma": {
-            "centre": float((df.err_c <= 2 * df.sigma_c).mean()),
-            "rotation": float((df.err_r <= 2 * df.sigma_r).mean()),
-            "both": float(((df.err_c <= 2 * df.sigma_c) & (df.err_r <= 2 * df.sigma_r)).mean()),
+        "published": {
+            "what": "the ENU pose's calibrated σ (sigma_center_m, sigma_rotation_deg, in gt/test.json) against "
+            "its error in ENU",
+            "stated_sigma_centre_m": _q(df.sigma_c),
+            "stated_sigma_rotation_deg": _q(df.sigma_r),
+            "true_error_centre_m": _q(df.err_c),
+            "true_error_rotation_deg": _q(df.err_r),
+            "error_over_sigma_centre": _q(df.err_c / df.sigma_c),
+            "error_over_sigma_rotation": _q(df.err_r / df.sigma_r),
+            "coverage_2sigma": _coverage(df.err_c, df.sigma_c, df.err_r, df.sigma_r),
+            "coverage_2sigma_of_the_raw_covariance": _coverage(df.err_c, df.raw_c, df.err_r, df.raw_r),
+            "beyond_3sigma": int(((df.err_c > 3 * df.sigma_c) | (df.err_r > 3 * df.sigma_r)).sum()),
         },
-        "coverage_2sigma_raw": {
-            "centre": float((df.err_c <= 2 * df.raw_c).mean()),
-            "rotation": float((df.err_r <= 2 * df.raw_r).mean()),
+        "model": {
+            "what": "the σ within the model (model_sigma_*, what the tiers judge) against the error after the "
+            "best-fit Sim3 of the model onto the truth (the registration's error alone, as the audit fits it)",
+            "stated_sigma_centre_m": _q(df.msig_c),
+            "stated_sigma_rotation_deg": _q(df.msig_r),
+            "true_error_centre_m": _q(df.fit_c),
+            "true_error_rotation_deg": _q(df.fit_r),
+            "coverage_2sigma": _coverage(df.fit_c, df.msig_c, df.fit_r, df.msig_r),
+            "coverage_2sigma_of_the_raw_covariance": _coverage(df.fit_c, df.raw_c, df.fit_r, df.raw_r),
+            "beyond_3sigma": int(((df.fit_c > 3 * df.msig_c) | (df.fit_r > 3 * df.msig_r)).sum()),
         },
-        "beyond_3sigma": int(((df.err_c > 3 * df.sigma_c) | (df.err_r > 3 * df.sigma_r)).sum()),
         "false_registrations_5deg_2m": int(((df.err_r > FALSE[0]) | (df.err_c > FALSE[1])).sum()),
-        "per_photo": every.drop(columns=["u_c", "u_r"]).round(4).to_dict(orient="records"),
+        "per_photo": every.drop(columns=["u_c", "u_r", "m_c", "m_r"]).round(4).to_dict(orient="records"),
     }
     if bound is not None:
         out["tier_bound"] = {"centre_m": bound[0], "rotation_deg": bound[1]}
-        out["sigma_beyond_bound"] = int(((df.sigma_c > bound[0]) | (df.sigma_r > bound[1])).sum())
+        out["model_sigma_beyond_bound"] = int(((df.msig_c > bound[0]) | (df.msig_r > bound[1])).sum())
+        out["published_sigma_beyond_bound"] = int(((df.sigma_c > bound[0]) | (df.sigma_r > bound[1])).sum())
         out["true_error_beyond_bound"] = int(((df.err_c > bound[0]) | (df.err_r > bound[1])).sum())
         out["true_error_beyond_2x_bound"] = int(((df.err_c > 2 * bound[0]) | (df.err_r > 2 * bound[1])).sum())
     return out
 
 
 def _fit(rows: list[dict], configured: dict[str, float]) -> dict:
-    """Smallest inflation with 2σ covering ≥ 90 % (in-sample), the leave-one-out coverage of that fit, and the
-    coverage and largest error / 2σ ratio at the configured inflation."""
+    """Per σ (published vs ENU error, within the model vs error after the best-fit Sim3) and component: the
+    smallest inflation with 2σ covering ≥ 90 % (in-sample), the leave-one-out coverage of that fit, and the
+    coverage at the configured inflation."""
     if len(rows) < 3:
         return {"n": len(rows)}
     df = pd.DataFrame(rows)
     out = {"n": len(df), "image_ids": df.image_id.tolist(), "target": COVERAGE_TARGET}
-    for comp, err, u in (("centre", df.err_c, df.u_c), ("rotation", df.err_r, df.u_r)):
+    cases = (
+        ("published", "centre", df.err_c, df.u_c), ("published", "rotation", df.err_r, df.u_r),
+        ("model", "centre", df.fit_c, df.m_c), ("model", "rotation", df.fit_r, df.m_r),
+    )  # fmt: skip
+    for which, comp, err, u in cases:
         ratio = np.asarray(err / (2 * u), float)
         k = float(np.quantile(ratio, COVERAGE_TARGET, method="higher"))
         loo = [ratio[i] <= np.quantile(np.delete(ratio, i), COVERAGE_TARGET, method="higher") for i in range(len(df))]
-        out[comp] = {
+        out.setdefault(which, {})[comp] = {
             "inflation_in_sample_90pct": k,
             "inflation_in_sample_95pct": float(np.quantile(ratio, 0.95, method="higher")),
             "inflation_covering_all": float(ratio.max()),
@@ -129,6 +155,23 @@ def _fit(rows: list[dict], configured: dict[str, float]) -> dict:
             "coverage_at_configured_inflation": float(np.mean(ratio <= configured[comp])),
         }
     return out
+
+
+def _best_fit(layout: SceneLayout, truth: dict[str, Pose]):
+    """The audit's best-fit Sim3 of the model's contemporary cameras onto the truth (audit.py)."""
+    model = load_model(layout, frame="enu")
+    contemporary = read_manifest(layout, "contemporary").set_index("path")
+    est = {
+        contemporary.loc[im.name, "image_id"]: pose_from_rigid3d(im.cam_from_world())
+        for im in model.images.values()
+        if im.has_pose and im.name in contemporary.index
+    }
+    ids = sorted(est)
+    best, _ = ransac_sim3(
+        np.stack([est[i].centre for i in ids]), np.stack([truth[i].centre for i in ids]),
+        inlier_threshold=BEST_FIT_INLIER_M,
+    )  # fmt: skip
+    return best, model
 
 
 def _test_tiers(layout: SceneLayout) -> dict | None:
@@ -158,7 +201,8 @@ def main(argv=None) -> int:
         build_s = time.perf_counter() - t0
     cfg = scene.build.register
     truth_df = pd.read_parquet(layout.truth_cameras).set_index("image_id")
-    model = load_model(layout, frame="enu")
+    truths = {i: Pose.from_qt([t.qw, t.qx, t.qy, t.qz], [t.tx, t.ty, t.tz]) for i, t in truth_df.iterrows()}
+    best, model = _best_fit(layout, truths)
     ground_z = ground_height(model)
     metric = bool(read_json(layout.alignment)["metric"])
     historic = truth_df.index[truth_df.role == "historic"]
@@ -173,8 +217,9 @@ def main(argv=None) -> int:
             counts["failed"] += 1
             continue
         t = truth_df.loc[image_id]
-        truth = Pose.from_qt([t.qw, t.qx, t.qy, t.qz], [t.tx, t.ty, t.tz])
+        truth = truths[image_id]
         pose = rec.pose()
+        fitted = best.transform_pose(pose)
         row = {
             "image_id": image_id,
             "kind": str(t.get("kind", "")),
@@ -182,18 +227,23 @@ def main(argv=None) -> int:
             "tier": rec.tier,
             "err_c": float(np.linalg.norm(pose.centre - truth.centre)),
             "err_r": float(rotation_angle_deg(pose.rotation, truth.rotation)),
-            "sigma_c": rec.sigma_center_m if rec.sigma_center_m is not None else np.nan,
-            "sigma_r": rec.sigma_rotation_deg if rec.sigma_rotation_deg is not None else np.nan,
+            "fit_c": float(np.linalg.norm(fitted.centre - truth.centre)),
+            "fit_r": float(rotation_angle_deg(fitted.rotation, truth.rotation)),
+            "sigma_c": _nan(rec.sigma_center_m),
+            "sigma_r": _nan(rec.sigma_rotation_deg),
+            "msig_c": _nan(rec.model_sigma_center_m),
+            "msig_r": _nan(rec.model_sigma_rotation_deg),
             "raw_c": rec.centre_std_m,
             "raw_r": rec.rotation_std_deg,
             "num_inliers": rec.num_inliers,
             "depth_spread": rec.depth_spread,
         }
-        row["u_c"], row["u_r"] = _uninflated(rec.sigma_terms or {})
+        row["u_c"], row["u_r"] = _uninflated(rec.sigma_terms or {}, alignment=True)
+        row["m_c"], row["m_r"] = _uninflated(rec.sigma_terms or {}, alignment=False)
         rule = _rule(cfg, rec)
         # passes every rule but the σ bounds: the population the tiers (and the inflation) are about
-        unbounded = dataclasses.replace(rec, sigma_center_m=0.0, sigma_rotation_deg=0.0, centre_std_m=0.0,
-                                        rotation_std_deg=0.0)  # fmt: skip
+        unbounded = dataclasses.replace(rec, model_sigma_center_m=0.0, model_sigma_rotation_deg=0.0,
+                                        centre_std_m=0.0, rotation_std_deg=0.0)  # fmt: skip
         row["passes_all_but_sigma"] = not acceptance(unbounded, rule, metric=metric, ground_z=ground_z)
         if row["passes_all_but_sigma"] and rec.sigma_terms:
             candidates.append(row)
@@ -222,10 +272,19 @@ def main(argv=None) -> int:
         "tiers": tiers,
         "all_accepted": _group(accepted, None),
         "targets": {
-            "coverage_2sigma_ge_90pct_every_tier": all(
-                g.get("n", 0) == 0 or g["coverage_2sigma"]["both"] >= COVERAGE_TARGET for g in tiers.values()
+            "published_coverage_2sigma_ge_90pct_every_tier": all(
+                g.get("n", 0) == 0 or g["published"]["coverage_2sigma"]["both"] >= COVERAGE_TARGET
+                for g in tiers.values()
             ),
-            "no_sigma_beyond_its_tier_bound": all(g.get("sigma_beyond_bound", 0) == 0 for g in tiers.values()),
+            "model_coverage_2sigma_ge_90pct_every_tier": all(
+                g.get("n", 0) == 0 or g["model"]["coverage_2sigma"]["both"] >= COVERAGE_TARGET for g in tiers.values()
+            ),
+            "no_model_sigma_beyond_its_tier_bound": all(
+                g.get("model_sigma_beyond_bound", 0) == 0 for g in tiers.values()
+            ),
+            "no_published_sigma_beyond_its_tier_bound": all(
+                g.get("published_sigma_beyond_bound", 0) == 0 for g in tiers.values()
+            ),
             "false_registrations_5deg_2m": sum(g.get("false_registrations_5deg_2m", 0) for g in tiers.values()),
         },
         "refused_with_pose_by_kind": {k: _group(v, None) for k, v in sorted(refused.items())},
@@ -240,14 +299,15 @@ def main(argv=None) -> int:
     write_json(out, report)
     print(f"wrote {out}")
     for t, g in tiers.items():
-        if g.get("n"):
-            cov = g["coverage_2sigma"]
+        for which in ("published", "model") if g.get("n") else ():
+            h = g[which]
+            cov = h["coverage_2sigma"]
             print(
-                f"{t:>6}: {g['n']} photos; 2σ covers centre {100 * cov['centre']:.0f} %, rotation "
+                f"{t:>6} {which:>9}: {g['n']} photos; 2σ covers centre {100 * cov['centre']:.0f} %, rotation "
                 f"{100 * cov['rotation']:.0f} %, both {100 * cov['both']:.0f} %; error median "
-                f"{g['true_error_centre_m']['median']:.2f} m / {g['true_error_rotation_deg']['median']:.2f}°, "
-                f"σ median {g['stated_sigma_centre_m']['median']:.2f} m / "
-                f"{g['stated_sigma_rotation_deg']['median']:.2f}°"
+                f"{h['true_error_centre_m']['median']:.2f} m / {h['true_error_rotation_deg']['median']:.2f}°, "
+                f"σ median {h['stated_sigma_centre_m']['median']:.2f} m / "
+                f"{h['stated_sigma_rotation_deg']['median']:.2f}°"
             )
     print(f"counts of {len(historic)}: {counts}; targets: {report['targets']}")
     print(f"inflation fit: {report['inflation_fit_on_candidates']}")

@@ -238,7 +238,8 @@ class PropagationConfig:
 class AcceptanceConfig:
     """``[build.register.acceptance]``: the rule a PnP pose must pass to count as registered, and its tier.
 
-    The σ bounds apply to the calibrated σ (``[build.register.uncertainty]``, docs/REGISTRATION.md): a pose
+    The σ bounds apply to the calibrated σ within the model (``[build.register.uncertainty]``,
+    docs/REGISTRATION.md): a pose
     within the exact bounds is tier ``exact``; one that passes every other rule but only the coarse bounds is
     tier ``coarse``; beyond those it is refused.
     """
@@ -288,7 +289,7 @@ class UncertaintyConfig:
     bootstrap_samples: int = 32  # re-solves of the pose on inliers resampled with replacement (< 2: none)
     seed: int = 0  # seed of the resampling (sample b's PnP-RANSAC: seed + b)
     alignment: bool = True  # add the spread of the GPS alignment (alignment.json -> bootstrap), metric scenes
-    centre_inflation: float = 1.25  # calibrated centre σ = this × the combined spread (demo fit, REGISTRATION.md)
+    centre_inflation: float = 1.5  # calibrated centre σ = this × the combined spread (demo fit, REGISTRATION.md)
     rotation_inflation: float = 1.25  # calibrated rotation σ = this × the combined spread (demo fit, REGISTRATION.md)
 
     RANGES: ClassVar[dict] = {

@@ -75,6 +75,18 @@ def test_the_bootstrap_is_seeded_and_grows_with_the_noise():
     assert c.bootstrap.centre_m > 3 * a.bootstrap.centre_m
 
 
+def test_the_sigma_within_the_model_leaves_the_alignment_out():
+    rng = np.random.default_rng(5)
+    truth, pts, uv = _problem(rng)
+    yaw = np.radians(1.0)
+    turn = Sim3(1.0, np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), np.zeros(3))
+    cfg = UncertaintyConfig(bootstrap_samples=6)
+    s = calibrated_sigma(uv, pts, truth, F, W, H, cfg, covariance=(0.01, 0.01), alignment=[turn, turn.inverse()])
+    assert s.alignment.rotation_deg == pytest.approx(1.0, rel=0.01)
+    assert s.rotation_deg > 1.25 > s.model_rotation_deg  # inflation 1.25 × the alignment's 1° in the published σ
+    assert s.model_rotation_deg == pytest.approx(1.25 * max(0.01, s.bootstrap.rotation_deg))
+
+
 def test_combine_takes_the_larger_photo_term_adds_the_alignment_and_inflates():
     cfg = UncertaintyConfig(centre_inflation=2.0, rotation_inflation=1.5)
     c, r = combine(Spread(0.3, 0.2), Spread(0.4, 0.1), Spread(0.3, 0.0), cfg)
@@ -138,7 +150,9 @@ def _record(**kw) -> Registration:
 )
 def test_the_tier_follows_the_calibrated_sigma_bounds(sigma, metric, expected):
     cfg = RegisterConfig()  # exact 1 m / 1°, coarse 3 m / 3°
-    rec = _record(sigma_center_m=sigma[0], sigma_rotation_deg=sigma[1])
+    # the rule judges the σ within the model; the published σ (with the GPS alignment's term) may be larger
+    rec = _record(model_sigma_center_m=sigma[0], model_sigma_rotation_deg=sigma[1], sigma_center_m=9.0,
+                  sigma_rotation_deg=9.0)  # fmt: skip
     reasons = acceptance(rec, cfg, metric=metric, ground_z=0.0)
     if expected is None:
         assert len(reasons) == 1 and "the coarse tier's bound" in reasons[0], reasons
@@ -149,10 +163,11 @@ def test_the_tier_follows_the_calibrated_sigma_bounds(sigma, metric, expected):
 def test_a_pose_refused_for_another_reason_stays_refused_whatever_its_sigma():
     cfg = RegisterConfig()
     for bad in ({"depth_spread": 0.01}, {"num_inliers": 10}, {"reproj_rmse_px": 9.0}):
-        rec = _record(sigma_center_m=0.3, sigma_rotation_deg=0.3, **bad)
+        rec = _record(model_sigma_center_m=0.3, model_sigma_rotation_deg=0.3, **bad)
         assert acceptance(rec, cfg, metric=True, ground_z=0.0)
     # the calibrated σ is what the rule judges; the refinement's σ only where none was made
-    assert tier(_record(centre_std_m=0.2, sigma_center_m=1.8, sigma_rotation_deg=0.3), cfg, metric=True) == "coarse"
+    calibrated = _record(centre_std_m=0.2, model_sigma_center_m=1.8, model_sigma_rotation_deg=0.3)
+    assert tier(calibrated, cfg, metric=True) == "coarse"
     assert tier(_record(centre_std_m=1.8), cfg, metric=True) == "coarse"
     # a refused record's table row has no tier and no pose
     row = to_row("h1", _record(status="refused", tier=None, sigma_center_m=9.0, sigma_rotation_deg=9.0), "enu")
@@ -164,8 +179,13 @@ def _split_layout(tmp_path) -> tuple:
     layout = SceneLayout(tmp_path / scene.name)
     (layout.dir / "manifests").mkdir(parents=True)
     ids = ["h0", "h1", "h2", "h3"]
-    pd.DataFrame({"image_id": ids, "path": [f"{i}.jpg" for i in ids]}).to_parquet(layout.manifest("historic"))
-    pd.DataFrame({"image_id": ["c0"], "path": ["c0.jpg"]}).to_parquet(layout.manifest("contemporary"))
+    common = {"source": "local", "licence": "CC0"}
+    pd.DataFrame({"image_id": ids, "path": [f"{i}.jpg" for i in ids], "role": "historic", **common}).to_parquet(
+        layout.manifest("historic")
+    )
+    pd.DataFrame({"image_id": ["c0"], "path": ["c0.jpg"], "role": "contemporary", **common}).to_parquet(
+        layout.manifest("contemporary")
+    )
     write_json(layout.alignment, {"metric": True, "enu_from_model": Sim3.identity().to_dict()})
     recs = {
         "h0": _record(status="registered", tier="exact", sigma_center_m=0.6, sigma_rotation_deg=0.4),
@@ -235,3 +255,21 @@ def test_pose_helpers_keep_the_pose_frame():
     # ±0.5° about the origin moves a camera 100 m away by ±0.87 m and turns it by ±0.5°
     assert spread.centre_m == pytest.approx(100 * np.sin(yaw), rel=0.01)
     assert spread.rotation_deg == pytest.approx(0.5, rel=0.01)
+
+
+def test_the_dataset_card_and_the_review_page_show_the_tiers(tmp_path):
+    from histscene.review.page import page_data
+    from histscene.sources.card import render_card
+
+    scene, layout = _split_layout(tmp_path)
+    split.run(scene=scene, layout=layout)
+    card = render_card(scene, layout)
+    assert "## Ground-truth tiers (test images)" in card and "| 1 | 1 | 1 |" in card
+    layout.validation.parent.mkdir(parents=True, exist_ok=True)
+    ids = ["h0", "h1", "h3"]
+    pd.DataFrame({"image_id": ids, "role": "historic", "status": "ok", "renderer": "sparse"}).to_parquet(
+        layout.validation
+    )
+    cards = {c["image_id"]: c for c in page_data(layout)["cards"]}
+    assert cards["h1"]["tier"] == "coarse" and cards["h1"]["sigma_center_m"] == 2.2
+    assert cards["h3"]["tier"] is None and cards["h3"]["sigma_center_m"] is None

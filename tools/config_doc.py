@@ -98,6 +98,7 @@ def main() -> None:
         table(C.AlignConfig, "`[build.align]`"),
         table(C.RegisterConfig, "`[build.register]`"),
         table(C.AcceptanceConfig, "`[build.register.acceptance]`"),
+        table(C.UncertaintyConfig, "`[build.register.uncertainty]`"),
         table(C.GuidedConfig, "`[build.register.guided]`"),
         table(C.PropagationConfig, "`[build.register.propagation]`"),
         table(C.LearnedConfig, "`[build.register.learned]`"),

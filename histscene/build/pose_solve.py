@@ -3,9 +3,9 @@ matching, refinement of (pose, f, cx, cy), and the acceptance rule; the per-phot
 
 A pose is accepted only if it passes every documented check (``RegisterConfig``): enough PnP inliers, inlier
 ratio, inlier reprojection RMSE, a plausible focal length, strong enough perspective, the camera not below
-ground nor absurdly high, its view direction not pointing at the sky, and its calibrated σ (uncertainty.py)
-within the coarse bounds; its tier is ``exact`` within the exact σ bounds, else ``coarse``. A failure stays a
-failure: its pose columns are NaN.
+ground nor absurdly high, its view direction not pointing at the sky, and its calibrated σ within the model
+(uncertainty.py) within the coarse bounds; its tier is ``exact`` within the exact σ bounds, else ``coarse``.
+A failure stays a failure: its pose columns are NaN.
 """
 
 from __future__ import annotations
@@ -58,8 +58,10 @@ class Registration:
     centre_std_m: float | None = None  # camera-centre standard deviation from the refinement, model units
     rotation_std_deg: float | None = None  # rotation standard deviation from the refinement, degrees
     focal_std_px: float | None = None  # focal-length standard deviation from the refinement, px
-    sigma_center_m: float | None = None  # calibrated camera-centre σ (uncertainty.py), model units (m in ENU)
-    sigma_rotation_deg: float | None = None  # calibrated rotation σ (uncertainty.py), degrees
+    sigma_center_m: float | None = None  # calibrated camera-centre σ of the ENU pose (uncertainty.py), m
+    sigma_rotation_deg: float | None = None  # calibrated rotation σ of the ENU pose (uncertainty.py), degrees
+    model_sigma_center_m: float | None = None  # calibrated centre σ within the model (no alignment term), m
+    model_sigma_rotation_deg: float | None = None  # calibrated rotation σ within the model, degrees
     sigma_terms: dict | None = None  # the spreads the calibrated σ combines: covariance, bootstrap, alignment
     tier: str | None = None  # exact | coarse: which σ bounds of the acceptance rule a registered pose meets
     depth_spread: float | None = None  # (p90 - p10) / median of the inliers' depths
@@ -161,8 +163,9 @@ def acceptance(result: Registration, cfg: RegisterConfig, *, metric: bool, groun
 
 
 def pose_sigma(r: Registration) -> tuple[float | None, float | None]:
-    """(centre σ, rotation σ) the rule judges: the calibrated σ, or the refinement's where none was made."""
-    return _or(r.sigma_center_m, r.centre_std_m), _or(r.sigma_rotation_deg, r.rotation_std_deg)
+    """(centre σ, rotation σ) the rule judges: the calibrated σ within the model (the registration's own, without
+    the GPS alignment's), or the refinement's where none was made."""
+    return _or(r.model_sigma_center_m, r.centre_std_m), _or(r.model_sigma_rotation_deg, r.rotation_std_deg)
 
 
 def tier(result: Registration, cfg: RegisterConfig, *, metric: bool) -> str:
@@ -298,6 +301,7 @@ def solve_pose(
             alignment=alignment if cfg.uncertainty.alignment and metric else None, pp_prior_frac=cfg.pp_prior_frac,
         )  # fmt: skip
         rec.sigma_center_m, rec.sigma_rotation_deg = sigma.centre_m, sigma.rotation_deg
+        rec.model_sigma_center_m, rec.model_sigma_rotation_deg = sigma.model_centre_m, sigma.model_rotation_deg
         rec.sigma_terms = sigma.to_json()
     err = reprojection(pose, focal, cx, cy, pts3d[mask], pts2d[mask])
     depth = pose.transform(pts3d[mask])[:, 2]

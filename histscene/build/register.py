@@ -93,7 +93,8 @@ TABLE_COLUMNS = [
     "image_id", "status", "failure_reason", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "frame", "camera_model",
     "width", "height", "params", "focal_px", "intrinsics_origin", "num_features", "num_matches",
     "num_correspondences", "num_inliers", "inlier_ratio", "reproj_rmse_px", "centre_std_m", "rotation_std_deg",
-    "sigma_center_m", "sigma_rotation_deg", "tier", "provenance", "seconds",
+    "sigma_center_m", "sigma_rotation_deg", "model_sigma_center_m", "model_sigma_rotation_deg", "tier",
+    "provenance", "seconds",
 ]  # fmt: skip
 
 
@@ -129,6 +130,8 @@ def to_row(image_id: str, rec: Registration, frame: str) -> dict:
         "rotation_std_deg": value(rec.rotation_std_deg, np.nan),
         "sigma_center_m": value(rec.sigma_center_m, np.nan),
         "sigma_rotation_deg": value(rec.sigma_rotation_deg, np.nan),
+        "model_sigma_center_m": value(rec.model_sigma_center_m, np.nan),
+        "model_sigma_rotation_deg": value(rec.model_sigma_rotation_deg, np.nan),
         "tier": rec.tier if registered else None,
         "provenance": json.dumps(value(rec.provenance, {})),
         "seconds": value(rec.seconds, np.nan),

@@ -15,8 +15,11 @@ centre's distance or the rotation's geodesic angle — is compared with one numb
 
 σ = inflation × sqrt(max(covariance, bootstrap)² + alignment²), the inflation per component (centre,
 rotation) from ``[build.register.uncertainty]``, fitted on the demo's exact truth and documented in
-docs/REGISTRATION.md ("Calibrated σ and tiers"). :func:`calibrated_sigma` is the one entry point: a joint
-solution of several photos can call it with its own inliers and covariance.
+docs/REGISTRATION.md ("Calibrated σ and tiers"). That is the σ of the published pose (ENU), which the ground
+truth carries. The same without the alignment term, inflation × max(covariance, bootstrap), is the σ within the
+model: how well the photo is registered, which the acceptance rule and the tiers judge (the alignment is shared
+by every photo of a scene, and no photo can improve it). :func:`calibrated_sigma` is the one entry point: a
+joint solution of several photos can call it with its own inliers and covariance.
 """
 
 from __future__ import annotations
@@ -47,8 +50,10 @@ class Spread:
 class Sigma:
     """A pose's calibrated σ and the terms it was made from (each a :class:`Spread`, None where not used)."""
 
-    centre_m: float  # calibrated camera-centre σ, model units (metres in ENU)
-    rotation_deg: float  # calibrated rotation σ, degrees
+    centre_m: float  # calibrated camera-centre σ in the published frame, model units (metres in ENU)
+    rotation_deg: float  # calibrated rotation σ in the published frame, degrees
+    model_centre_m: float  # calibrated centre σ within the model (no alignment term): the tiers judge it
+    model_rotation_deg: float  # calibrated rotation σ within the model (no alignment term), degrees
     covariance: Spread
     bootstrap: Spread | None
     alignment: Spread | None
@@ -238,4 +243,8 @@ def calibrated_sigma(
     )  # fmt: skip
     align = alignment_spread(pose, alignment or [])
     centre, rotation = combine(cov, boot, align, cfg)
-    return Sigma(centre_m=centre, rotation_deg=rotation, covariance=cov, bootstrap=boot, alignment=align)
+    model_centre, model_rotation = combine(cov, boot, None, cfg)
+    return Sigma(
+        centre_m=centre, rotation_deg=rotation, model_centre_m=model_centre, model_rotation_deg=model_rotation,
+        covariance=cov, bootstrap=boot, alignment=align,
+    )  # fmt: skip

@@ -44,10 +44,11 @@ def _tier_lines(splits: dict | None) -> list[str]:
         "|---:|---:|---:|",
         f"| {n['exact']} | {n['coarse']} | {none} |",
         "",
-        "Each test pose carries a calibrated σ (`sigma_center_m`, metres in ENU; `sigma_rotation_deg`) in "
-        "`gt/test.json`. `exact`: σ within the exact bounds of `[build.register.acceptance]` (1 m, 1° by default); "
-        "`coarse`: within the coarse ones. The evaluator judges a query only at thresholds of at least 3σ "
-        "(docs/REGISTRATION.md, docs/EVALUATION.md).",
+        "Each test pose carries a calibrated σ (`sigma_center_m`, metres in ENU; `sigma_rotation_deg`, degrees; "
+        "the GPS alignment's spread included) in `gt/test.json`; the evaluator judges a query only at thresholds "
+        "of at least 3σ. The tier says how well the photo is registered in the model (its σ without the "
+        "alignment's term): `exact` within the exact bounds of `[build.register.acceptance]` (1 m, 1° by "
+        "default), `coarse` within the coarse ones (docs/REGISTRATION.md, docs/EVALUATION.md).",
         "",
     ]
 
