@@ -43,7 +43,11 @@ def check_ranges(cls, values: dict, where: str) -> None:
         if key not in values:
             continue
         v = values[key]
-        bad = not math.isfinite(v) or (v <= low if low_open else v < low) or (high is not None and v > high)
+        try:
+            finite = math.isfinite(v)
+        except OverflowError:  # an integer too large for a float
+            finite = False
+        bad = not finite or (v <= low if low_open else v < low) or (high is not None and v > high)
         if bad:
             rel = ">" if low_open else "≥"
             span = f"{rel} {low:g}" + (f" and ≤ {high:g}" if high is not None else "")

@@ -237,6 +237,7 @@ def _toml(table: str, body: str) -> dict:
         ("uncertainty", "centre_inflation = nan", "uncertainty.centre_inflation nan must be"),
         ("uncertainty", "rotation_inflation = -2.0", "uncertainty.rotation_inflation -2.0 must be"),
         ("uncertainty", "bootstrap_samples = -1", "uncertainty.bootstrap_samples -1 must be"),
+        ("uncertainty", "bootstrap_samples = 1000000", "uncertainty.bootstrap_samples 1000000 must be"),
         ("uncertainty", 'bootstrap_samples = "many"', "uncertainty.bootstrap_samples: expected an integer"),
     ],
 )
