@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -43,7 +44,9 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="histscene-bench-"))
     root = args.keep or tmp
     try:
+        load_before = os.getloadavg()
         wall = run_build(args.scene, root, "--overwrite")
+        load_after = os.getloadavg()
         scene_dir = root / json.loads((root / args.scene / "stats.json").read_text())["scene"]
         stages = stage_times(scene_dir)
         audit = json.loads((scene_dir / "audit.json").read_text()) if (scene_dir / "audit.json").exists() else {}
@@ -55,7 +58,19 @@ def main() -> None:
         result = {
             "command": f"histscene build {args.scene} --overwrite",
             "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, shared 2-core VM",
+            "load_average_before_after": [list(load_before), list(load_after)],
             "wall_s": round(wall, 1),
+            "features": {
+                stage: json.loads(report.read_text()).get("features_choice")
+                for stage, report in (
+                    ("register", scene_dir / "registration" / "report.json"),
+                    ("reconstruct", scene_dir / "sfm" / "reconstruct.json"),
+                )
+                if report.exists()
+            },
+            "registered_by_features": json.loads((scene_dir / "registration" / "report.json").read_text()).get(
+                "registered_by_features"
+            ),
             "stages": stages,
             "audit": {k: v for k, v in audit.items() if k != "historic"}
             | {"historic": {k: v for k, v in audit.get("historic", {}).items() if k != "per_image"}},

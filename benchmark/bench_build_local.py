@@ -81,12 +81,15 @@ def main() -> None:
         cmd += ["--contemporary", str(args.contemporary), "--historic", str(args.historic), "--gps", str(args.gps)]
         if args.features:
             cmd += ["--features", args.features]
+        load_before = os.getloadavg()
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True)
         wall = time.perf_counter() - t0
+        load_after = os.getloadavg()
         result = {
             "command": " ".join(["histscene", *cmd[3:]]).replace(str(root), "ROOT"),
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average before/after not controlled",
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+            "load_average_before_after": [list(load_before), list(load_after)],
             "wall_s": round(wall, 1),
             **collect(root / name),
         }

@@ -8,8 +8,9 @@ and ``--frames`` contemporary frames spread over the scene (every k-th), each ca
 them, and the matches are verified by one fundamental-matrix MAGSAC (4 px, the register stage's verifier). Per
 candidate: extraction seconds per image, matching seconds per pair, the verified inliers of every pair, and per
 photo its best frame's inliers (the register stage needs ≥ 30 PnP inliers; a photo whose best pair has fewer cannot
-reach them). All candidates run in one process on the same pairs, so their time ratios hold even on a loaded
-machine (the load average is recorded). Candidates:
+reach them). All candidates run in one process on the same pairs, interleaved image by image and pair by pair,
+and their process CPU seconds are recorded beside the wall seconds, so their ratios hold on a loaded machine (the
+load average is recorded). Candidates:
 
 - ``aliked-lightglue-2048`` / ``-1024``: ALIKED-n16 + LightGlue (the register stage's matcher, weights from
   ``histscene weights``) with 2048 / 1024 keypoints per image;
@@ -94,33 +95,49 @@ class XFeatLighterGlue:
             return self.matcher({"image0": side(a), "image1": side(b)})["matches"][0].numpy().astype(int)
 
 
-def run_candidate(name: str, extract, match, photos: list[Path], frames: list[Path]) -> dict:
-    t0 = time.perf_counter()
-    feats = {p: extract(read_rgb(p)) for p in photos + frames}
-    extract_s = (time.perf_counter() - t0) / len(feats)
-    inliers: dict[str, list[int]] = {}
-    t0 = time.perf_counter()
+def run_candidates(cands: dict, photos: list[Path], frames: list[Path]) -> dict:
+    """Every candidate on the same images and pairs, interleaved (each image, then each pair, goes through every
+    candidate in turn) so that a changing machine load falls on all of them alike. ``cands``: name -> (extract,
+    match). Times: wall seconds and process CPU seconds (all threads), per image and per pair."""
+    names = list(cands)
+    t = {n: {"extract_wall": 0.0, "extract_cpu": 0.0, "match_wall": 0.0, "match_cpu": 0.0} for n in names}
+    feats: dict[str, dict] = {n: {} for n in names}
+    for p in photos + frames:
+        rgb = read_rgb(p)
+        for n in names:
+            w0, c0 = time.perf_counter(), time.process_time()
+            feats[n][p] = cands[n][0](rgb)
+            t[n]["extract_wall"] += time.perf_counter() - w0
+            t[n]["extract_cpu"] += time.process_time() - c0
+    inliers: dict[str, dict[str, list[int]]] = {n: {} for n in names}
     for p in photos:
-        row = []
         for f in frames:
-            m = match(feats[p], feats[f])
-            mask = None
-            if len(m) >= 8:
-                mask = fundamental_inliers(feats[p].kp[m[:, 0]], feats[f].kp[m[:, 1]], 4.0, confidence=0.999)
-            row.append(int(mask.sum()) if mask is not None else 0)
-        inliers[p.name] = row
-    match_s = (time.perf_counter() - t0) / (len(photos) * len(frames))
-    best = [max(r) for r in inliers.values()]
-    print(f"{name}: {extract_s:.2f} s/image, {match_s:.2f} s/pair, best-pair inliers median {np.median(best):.0f}")
-    return {
-        "extract_s_per_image": round(extract_s, 3),
-        "match_s_per_pair": round(match_s, 3),
-        "best_pair_inliers_per_photo": dict(zip(inliers, best, strict=True)),
-        "best_pair_inliers_median": float(np.median(best)),
-        "photos_best_pair_30_or_more": int(sum(b >= 30 for b in best)),
-        "pair_inliers_total": int(sum(sum(r) for r in inliers.values())),
-        "inliers": inliers,
-    }
+            for n in names:
+                a, b = feats[n][p], feats[n][f]
+                w0, c0 = time.perf_counter(), time.process_time()
+                m = cands[n][1](a, b)
+                t[n]["match_wall"] += time.perf_counter() - w0
+                t[n]["match_cpu"] += time.process_time() - c0
+                mask = fundamental_inliers(a.kp[m[:, 0]], b.kp[m[:, 1]], 4.0, confidence=0.999) if len(m) >= 8 else None
+                inliers[n].setdefault(p.name, []).append(int(mask.sum()) if mask is not None else 0)
+    out = {}
+    n_img, n_pair = len(photos) + len(frames), len(photos) * len(frames)
+    for n in names:
+        best = [max(r) for r in inliers[n].values()]
+        out[n] = {
+            "extract_s_per_image": round(t[n]["extract_wall"] / n_img, 3),
+            "extract_cpu_s_per_image": round(t[n]["extract_cpu"] / n_img, 3),
+            "match_s_per_pair": round(t[n]["match_wall"] / n_pair, 3),
+            "match_cpu_s_per_pair": round(t[n]["match_cpu"] / n_pair, 3),
+            "best_pair_inliers_per_photo": dict(zip(inliers[n], best, strict=True)),
+            "best_pair_inliers_median": float(np.median(best)),
+            "photos_best_pair_30_or_more": int(sum(b >= 30 for b in best)),
+            "pair_inliers_total": int(sum(sum(r) for r in inliers[n].values())),
+            "inliers": inliers[n],
+        }
+        print(f"{n}: {out[n]['extract_cpu_s_per_image']:.2f} CPU s/image, {out[n]['match_cpu_s_per_pair']:.2f} CPU "
+              f"s/pair, best-pair inliers median {out[n]['best_pair_inliers_median']:.0f}")  # fmt: skip
+    return out
 
 
 def main() -> None:
@@ -149,26 +166,23 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "candidates": {},
     }
+    cands, weights = {}, {}
     for k in (2048, 1024):
         learned = dataclasses.replace(cfg.learned, max_keypoints=k, device="cpu")
         m = LearnedMatcher(dataclasses.replace(cfg, learned=learned))
-        out["candidates"][f"aliked-lightglue-{k}"] = {
-            "weights": m.weights,
-            **run_candidate(
-                f"aliked-lightglue-{k}", lambda rgb, m=m: m.extract(rgb, cfg.learned.max_side), m.match, photos, frames
-            ),  # fmt: skip
-        }
+        cands[f"aliked-lightglue-{k}"] = (lambda rgb, m=m: m.extract(rgb, cfg.learned.max_side), m.match)
+        weights[f"aliked-lightglue-{k}"] = m.weights
     if args.xfeat_wheel:
         x = XFeatLighterGlue(args.xfeat_wheel)
-        out["candidates"]["xfeat-lighterglue"] = {
-            "weights": x.files,
-            **run_candidate("xfeat-lighterglue", x.extract, x.match, photos, frames),
-        }
+        cands["xfeat-lighterglue"] = (x.extract, x.match)
+        weights["xfeat-lighterglue"] = x.files
+    for name, res in run_candidates(cands, photos, frames).items():
+        out["candidates"][name] = {"weights": weights[name], **res}
     out["load_average_before_after"] = [list(load_before), list(os.getloadavg())]
     path = RESULTS / f"matchers_{args.scene}.json"
     write_json(path, out)
     print(f"wrote {path}")
-    keys = ("extract_s_per_image", "match_s_per_pair", "photos_best_pair_30_or_more")
+    keys = ("extract_cpu_s_per_image", "match_cpu_s_per_pair", "photos_best_pair_30_or_more")
     print(json.dumps({k: {kk: v[kk] for kk in keys} for k, v in out["candidates"].items()}))
 
 

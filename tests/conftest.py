@@ -27,3 +27,29 @@ def tiny_neural(tmp_path_factory):
     layout = SceneLayout.of("demo-tiny", root)
     build_neural_scene(layout, "tiny", progress=False)
     return layout
+
+
+def published_weights_folder():
+    """The folder `histscene weights` installs into (torch's hub cache) when it holds the published ALIKED and
+    LightGlue files, else None (the tests that need them are skipped, with that reason)."""
+    from pathlib import Path
+
+    import torch
+
+    from histscene.build.learned.choice import WeightsMismatch, installed_weights
+    from histscene.config import LearnedConfig, RegisterConfig
+
+    folder = Path(torch.hub.get_dir()) / "checkpoints"
+    try:
+        _, ok = installed_weights(RegisterConfig(learned=LearnedConfig(weights_dir=str(folder))))
+    except WeightsMismatch:
+        ok = False
+    return folder if ok else None
+
+
+@pytest.fixture(scope="session")
+def published_weights():
+    folder = published_weights_folder()
+    if folder is None:
+        pytest.skip("the published ALIKED + LightGlue weights are not installed (`histscene weights`)")
+    return folder

@@ -3,7 +3,6 @@
 import json
 import shutil
 import sqlite3
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -224,26 +223,7 @@ def test_register_stage_runs_with_learned_features_from_checkpoint_files(tiny, t
         register_stage.run(scene=cfg, layout=layout, overwrite=True)
 
 
-def _published_weights():
-    """The folder `histscene weights` installs into (torch's hub cache) when it holds the published files."""
-    import torch
-
-    from histscene.build.learned.choice import WeightsMismatch, installed_weights
-    from histscene.config import RegisterConfig
-
-    folder = Path(torch.hub.get_dir()) / "checkpoints"
-    try:
-        _, ok = installed_weights(RegisterConfig(learned=LearnedConfig(weights_dir=str(folder))))
-    except WeightsMismatch:
-        ok = False
-    return folder if ok else None
-
-
-PUBLISHED_WEIGHTS = _published_weights()
-
-
-@pytest.mark.skipif(PUBLISHED_WEIGHTS is None, reason="the published weights are not installed (`histscene weights`)")
-def test_the_default_features_run_the_published_weights_and_repeat_exactly(tiny, tmp_path):
+def test_the_default_features_run_the_published_weights_and_repeat_exactly(tiny, tmp_path, published_weights):
     """``features = "auto"`` with the published ALIKED + LightGlue checkpoints installed: the register stage runs
     SIFT, then the learned features for the photos SIFT leaves, says so, and a rerun gives the same table."""
     import dataclasses
@@ -252,7 +232,7 @@ def test_the_default_features_run_the_published_weights_and_repeat_exactly(tiny,
     shutil.copytree(tiny.dir, layout.dir)
     cfg = get_scene_config("demo-tiny")
     assert cfg.build.register.features == "auto"
-    learned = LearnedConfig(weights_dir=str(PUBLISHED_WEIGHTS), max_keypoints=512, max_side=480, top_k=3)
+    learned = LearnedConfig(weights_dir=str(published_weights), max_keypoints=512, max_side=480, top_k=3)
     cfg.build.register = dataclasses.replace(cfg.build.register, learned=learned)
     tables = []
     for _ in range(2):

@@ -268,6 +268,43 @@ def test_a_learned_features_database_maps_like_the_sift_one(panorama_scene, tmp_
     assert recon.num_reg_images() >= 20 and recon.num_points3D() > 100
 
 
+def test_the_default_features_map_panoramas_with_learned_matches_that_repeat_exactly(
+    panorama_scene, tmp_path, published_weights
+):
+    """``features = "auto"`` with the published weights installed: a known-pose scene is mapped on ALIKED +
+    LightGlue matches, and a rebuild from the images (no cached features) writes the same learned database."""
+    import dataclasses
+    import shutil
+    import sqlite3
+
+    from histscene.config import LearnedConfig
+
+    cfg, layout, _ = panorama_scene
+    cfg = dataclasses.replace(cfg, build=dataclasses.replace(cfg.build))
+    learned = LearnedConfig(weights_dir=str(published_weights), max_keypoints=512, max_side=320)
+    cfg.build.register = dataclasses.replace(cfg.build.register, learned=learned)
+    assert cfg.build.reconstruct.features == "auto"
+    rows = []
+    for copy in ("a", "b"):
+        here = SceneLayout(tmp_path / copy / "pano")
+        here.dir.mkdir(parents=True)
+        for part in ("images", "manifests"):
+            shutil.copytree(layout.dir / part, here.dir / part)
+        summary = reconstruct.run(scene=cfg, layout=here)
+        con = sqlite3.connect(here.learned_database)
+        try:
+            rows.append({
+                table: con.execute(f"SELECT * FROM {table} ORDER BY 1").fetchall()
+                for table in ("images", "keypoints", "descriptors", "two_view_geometries")
+            })  # fmt: skip
+        finally:
+            con.close()
+    assert summary["features"] == "aliked-lightglue" and summary["features_choice"]["weights_installed"]
+    assert summary["learned_matching"]["pairs"] > 0 and summary["registered"] >= 20
+    assert not summary["heading_check"]["flagged"]
+    assert rows[0] == rows[1]
+
+
 def test_overlap_pairs_keep_facing_views_of_nearby_panoramas():
     from histscene.build import learned
 

@@ -77,12 +77,29 @@ def build_demo(results: Path) -> str:
     seeing = f"all {h['images']}" if h["see_landmark"] == h["images"] else f"{h['see_landmark']} of the {h['images']}"
     scale = f"{av['scale_error_pct']:+.1f}".replace("-", "−")
     gps_sigma = get_preset("default").gps_sigma_h_m  # the demo scene's preset (demo.toml): a setting, not a figure
+    choice = (b.get("features") or {}).get("register") or {}
+    by = b.get("registered_by_features") or {}
+    features = (
+        f"The default features (`{choice['requested_register']}`) ran `{choice['register']}`"
+        + (" with the published weights installed" if choice.get("weights_installed") else ", the weights absent")
+        + (f" ({', '.join(f'{v} registered by {k}' for k, v in sorted(by.items()))})" if by else "")
+        + ". "
+        if choice
+        else ""
+    )
+    load = b.get("load_average_before_after")
+    loaded = (
+        f"The 1-minute load average was {load[0][0]:.1f} before and {load[1][0]:.1f} after on these 2 cores, so the "
+        "times are those of a shared machine."
+        if load
+        else "The machine's speed varies from one measurement to the next."
+    )
     return f"""\
 **`histscene build demo`** (`python benchmark/bench_build.py`, `build_demo.json`): **{b["wall_s"]:.1f} s** end to end
 (ingest {s["ingest"]["seconds"]:.1f} s, reconstruct {s["reconstruct"]["seconds"]:.1f} s, align \
 {s["align"]["seconds"]:.1f} s, register {s["register"]["seconds"]:.1f} s, filter {s["filter"]["seconds"]:.1f} s, \
 validate {s["validate"]["seconds"]:.1f} s, split + audit {s["split"]["seconds"] + s["audit"]["seconds"]:.1f} s), \
-peak memory {peak_gib:.1f} GiB. The machine's speed varies from one measurement to the next.
+peak memory {peak_gib:.1f} GiB. {features}{loaded}
 
 **Builds repeat exactly.** The same images and config give the same database, model, registration table, splits,
 ground truth and audit in every run (checked by `tests/test_build_demo.py`). COLMAP numbers images as its
@@ -144,12 +161,13 @@ Known-pose mapping (GPS + headings, pose-prior bundle adjustment) builds one met
 rotations come from the homographies between its frames: this scene's frames turn out to be cut \
 {hr["elevation_deg"]["median"]:.0f}° above the
 horizon (median), which its headings do not say.
-- With SIFT (the default): {r["registered"]}/{r["images"]} frames in the model, GPS residual median \
+- With SIFT (`--features sift`, or without the weights installed): {r["registered"]}/{r["images"]} frames in the \
+model, GPS residual median \
 {sift["alignment_enu"]["residual_horizontal_m"]["median"]:.1f} m, the full build {sift["wall_s"]:.0f} s on 2 cores
   (`build_local_montbenon.json`). {none}: the best reaches {best_sift} PnP inliers
   (`registration_learned_montbenon-rotations-sift.json`).
-- With learned features (`histscene weights`, then `--features aliked-lightglue`: ALIKED + LightGlue for the
-  contemporary matches and the archival photos; `python benchmark/bench_learned.py`,
+- With learned features (`histscene weights`, then the default `auto` or `--features aliked-lightglue`: ALIKED + \
+LightGlue for the contemporary matches and the archival photos; `python benchmark/bench_learned.py`,
   `registration_learned_montbenon-rotations.json`): {learned["model"]["registered"]}/{learned["model"]["images"]} \
 frames. {lr["photos_with_30_or_more_inliers"]} of the {lr["historic"]} archival photos reach ≥ 30 PnP inliers
   (median {p30["inliers"]:.0f}), and their overlays put the model on the palace. In a rebuild from reused matches the
