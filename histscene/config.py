@@ -217,6 +217,26 @@ class PropagationConfig:
 
 
 @dataclass(kw_only=True)
+class JointConfig:
+    """``[build.register.joint]``: the archival photos reconstructed together, attached in one adjustment."""
+
+    enabled: bool = False  # reconstruct the historic photos among themselves and attach the sub-model(s)
+    min_model_photos: int = 2  # photos a sub-model needs to be attached
+    similarity_max_error_m: float = 2.0  # RANSAC inlier bound of the sub-model -> model similarity, model units (m)
+    min_similarity_inliers: int = 12  # cross-temporal 3-D pairs that must agree with the similarity, at least
+    min_cross_inliers: int = 30  # cross-temporal observations of the sub-model agreeing after the adjustment
+    max_cross_rmse_px: float = 3.0  # RMSE of those observations, px at the features' scale, at most
+    min_photo_agreeing: int = 8  # a photo's own direct matches within max_error_px of its joint pose, at least
+    loss_px: float = 2.0  # Huber scale of the joint adjustment's reprojection residuals, px
+    combine: str = "fill"  # fill (joint poses for photos not registered alone) | fill+better (+ where σ is smaller)
+
+    CHOICES: ClassVar[dict] = {"combine": ("fill", "fill+better")}
+
+    def __post_init__(self) -> None:
+        check_choices(type(self), vars(self), "build.register.joint")
+
+
+@dataclass(kw_only=True)
 class AcceptanceConfig:
     """``[build.register.acceptance]``: the rule a PnP pose must pass to count as registered."""
 
@@ -262,6 +282,7 @@ class RegisterConfig:
     features: str = "sift"  # sift | aliked-lightglue | sift+aliked-lightglue (learned where SIFT fails)
     guided: GuidedConfig = field(default_factory=GuidedConfig)
     propagation: PropagationConfig = field(default_factory=PropagationConfig)
+    joint: JointConfig = field(default_factory=JointConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     learned: LearnedConfig = field(default_factory=LearnedConfig)
 

@@ -175,6 +175,11 @@ class SceneLayout:
     def registration_report(self) -> Path:
         return self.dir / "registration" / "report.json"
 
+    @property
+    def registration_joint(self) -> Path:
+        """JSON: joint registration (sub-models of the historic photos, what was attached and why not)."""
+        return self.dir / "registration" / "joint.json"
+
     # --- validate-poses and review
     @property
     def validation_dir(self) -> Path:

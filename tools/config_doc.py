@@ -100,6 +100,7 @@ def main() -> None:
         table(C.AcceptanceConfig, "`[build.register.acceptance]`"),
         table(C.GuidedConfig, "`[build.register.guided]`"),
         table(C.PropagationConfig, "`[build.register.propagation]`"),
+        table(C.JointConfig, "`[build.register.joint]`"),
         table(C.LearnedConfig, "`[build.register.learned]`"),
         table(C.FilterConfig, "`[build.filter]`"),
         table(C.ValidateConfig, "`[build.validate]`"),

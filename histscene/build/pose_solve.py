@@ -64,7 +64,9 @@ class Registration:
     via: dict[str, int] | None = None  # propagation: registered photo -> tracks it carried over
     direct_inliers: int | None = None  # propagation: own correspondences that agree with the propagated pose
     propagation_failure: str | None = None  # propagation: why the photo stayed unregistered through others
-    provenance: dict | None = None  # method, how it was reached (direct | through historic), pose frame
+    joint: dict | None = None  # joint registration: the photo's sub-model, counts, σ and status there
+    alone_attempt: dict | None = None  # a joint pose: what the photo-by-photo registration had found
+    provenance: dict | None = None  # method, how it was reached (direct | through historic | jointly), pose frame
     settings: str | None = None  # the config and alignment the record was made with (reuse key)
 
     def to_json(self) -> dict[str, Any]:

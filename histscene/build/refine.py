@@ -82,9 +82,20 @@ def refine_pose_intrinsics(
     except np.linalg.LinAlgError:
         cov = np.full((9, 9), np.inf)
 
-    # camera centre C = -R^T t as a function of (rotvec, t): numerical Jacobian
-    def centre_of(q):
-        r = Rotation.from_rotvec(q[:3]).as_matrix() @ pose.rotation
+    centre_std, rot_std, focal_std = pose_std(cov, p, pose.rotation)
+    return Refined(refined, float(p[6]), float(p[7]), float(p[8]), res, centre_std, rot_std, focal_std)
+
+
+def pose_std(cov: np.ndarray, p: np.ndarray, r0: np.ndarray) -> tuple[float, float, float]:
+    """(centre σ, rotation σ in degrees, focal σ in px) from the covariance (9, 9) of (rotvec, t, f, cx, cy).
+
+    ``p`` (9,) the parameters at the solution, the rotation ``Rotation.from_rotvec(p[:3]) @ r0``; each σ is the
+    largest standard deviation over its axes (centre: model units, metres in ENU); inf where the covariance is not
+    finite.
+    """
+
+    def centre_of(q):  # camera centre C = -R^T t as a function of (rotvec, t): numerical Jacobian
+        r = Rotation.from_rotvec(q[:3]).as_matrix() @ r0
         return -r.T @ q[3:6]
 
     d = np.zeros((3, 9))
@@ -103,4 +114,4 @@ def refine_pose_intrinsics(
         else np.inf
     )
     focal_std = float(np.sqrt(max(cov[6, 6], 0.0))) if np.isfinite(cov[6, 6]) else np.inf
-    return Refined(refined, float(p[6]), float(p[7]), float(p[8]), res, centre_std, rot_std, focal_std)
+    return centre_std, rot_std, focal_std

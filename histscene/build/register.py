@@ -4,7 +4,9 @@ For each historic image: contrast normalisation and SIFT at a higher resolution 
 contemporary images (:mod:`histscene.build.sift`) -> matches to the features of the contemporary images that
 observe model points (:mod:`histscene.build.point_index`) -> PnP-RANSAC with the focal length unknown, guided
 matching, refinement and the acceptance rule (:mod:`histscene.build.pose_solve`); optionally, photos not
-registered directly through registered historic photos (:mod:`histscene.build.propagation`).
+registered directly through registered historic photos (:mod:`histscene.build.propagation`); optionally, the
+historic photos reconstructed among themselves and attached to the model in one adjustment
+(:mod:`histscene.build.joint`).
 
 Per-image results go to ``registration/work/<image id>.json`` as they finish, so an interrupted run resumes;
 the table ``registration/historic.parquet`` is written at the end.
@@ -15,8 +17,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import tempfile
 import time
 from collections import Counter
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -330,6 +334,56 @@ def _propagate(ctx: _Context, records: dict[str, Registration]) -> int:
     return n
 
 
+def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, Registration], dict | None]:
+    """Joint registration (:mod:`histscene.build.joint`): the records combined with the joint ones, and its report.
+
+    Recomputed on every run from the photos' saved features (``registration/work/<id>.npz``); the per-photo
+    records on disk stay the photo-by-photo ones. Report: ``registration/joint.json``.
+    """
+    from histscene.build.joint import combine, register_jointly
+
+    cfg = ctx.cfg
+    if not cfg.joint.enabled or cfg.naive:
+        return records, None
+    if not ctx.sift:
+        report = {"skipped": "joint registration uses the SIFT path's features and matches (build.register.features)"}
+        write_json(ctx.layout.registration_joint, report)
+        return records, report
+    keeps = {i: k for i in records if (k := load_keep(ctx.layout.registration_work / f"{i}.npz")) is not None}
+    if ctx.index is None:
+        ctx.index = PointIndex.build(ctx.model, ctx.layout.database)
+    with tempfile.TemporaryDirectory(dir=ctx.layout.registration_work.parent) as tmp:
+        joint, report = register_jointly(
+            keeps, records, ctx.index.xyz, cfg, metric=ctx.metric, ground_z=ctx.ground_z, tmp=Path(tmp)
+        )
+    combined, taken = combine(records, joint, cfg.joint)
+    for photo in taken:
+        rec, j = combined[photo], combined[photo].joint
+        rec.provenance = {
+            "method": method_description(cfg) + " + historic sub-model (COLMAP) attached in one joint adjustment",
+            "reached": "jointly",
+            "sub_model": j.get("sub_model"),
+            "sub_model_photos": j.get("sub_model_photos"),
+            "cross_temporal_observations": {
+                "photo": j.get("cross_temporal_photo"), "sub_model": j.get("cross_temporal_sub_model"),
+            },
+            "pose_frame": ctx.frame,
+        }  # fmt: skip
+        rec.settings = ctx.settings
+        rec.seconds = report["seconds"]
+    report["combine"] = cfg.joint.combine
+    report["registered_jointly"] = sorted(taken)
+    report["photos"] = {
+        photo: {k: v for k, v in (combined[photo].joint or {}).items() if k not in ("qvec_wxyz", "tvec")}
+        | {"pose": {"qvec_wxyz": j.qvec_wxyz, "tvec": j.tvec}, "focal_px": j.focal_px}
+        | {"alone": {k: getattr(records[photo], k) for k in ("status", "centre_std_m", "rotation_std_deg")}}
+        for photo, j in joint.items()
+    }
+    write_json(ctx.layout.registration_joint, report)
+    log.info(f"register: {len(taken)} more photos registered jointly ({report['seconds']:.0f} s)")
+    return combined, report
+
+
 def _summary(ctx: _Context, records: dict[str, Registration], table: pd.DataFrame, n_propagated: int) -> dict:
     """The stage report ``registration/report.json``."""
     cfg = ctx.cfg
@@ -348,6 +402,7 @@ def _summary(ctx: _Context, records: dict[str, Registration], table: pd.DataFram
         "registered_by_features": dict(Counter(r.features or "sift" for r in registered)),
         "learned_weights": ctx.matcher.weights if ctx.matcher is not None else None,
         "through_historic": n_propagated,
+        "jointly": sum(1 for r in registered if (r.provenance or {}).get("reached") == "jointly"),
         "median_inliers": float(table.loc[table.status == "registered", "num_inliers"].median()) if n_reg else 0.0,
         "median_pose_inliers_after_guided_matching": (
             float(np.median([r.num_pose_inliers or 0 for r in registered])) if n_reg else 0.0
@@ -373,6 +428,7 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
         _prepare(ctx)
     _register_pending(ctx, pending, records)
     n_propagated = _propagate(ctx, records)
+    records, _ = _joint(ctx, records)
     table = pd.DataFrame([to_row(i, r, ctx.frame) for i, r in records.items()], columns=TABLE_COLUMNS)
     write_parquet(layout.registration, table)
     summary = _summary(ctx, records, table, n_propagated)

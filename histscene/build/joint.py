@@ -1,0 +1,422 @@
+"""Joint registration: the archival photos reconstructed among themselves, the sub-model attached in one step.
+
+Archival photos of one building match each other far better than they match today's frames, and a set of them
+shares one geometry. With ``[build.register.joint] enabled = true``, after the photo-by-photo registration:
+
+1. **sub-models**: every pair of photos is matched (the photos' SIFT features, the register stage's pairwise
+   verification: mutual nearest neighbours, ratio test, fundamental-matrix RANSAC), the verified matches go into
+   a temporary COLMAP database (one SIMPLE_PINHOLE camera per photo, focal length unknown) and COLMAP's
+   incremental mapper reconstructs one or several sub-models in their own frame and scale;
+2. **similarity**: the cross-temporal 2-D/3-D correspondences every photo got from the per-photo matching
+   (feature -> contemporary point) whose feature is on a sub-model track give 3-D pairs (sub-model point,
+   model point), pooled over all photos of the sub-model; a RANSAC similarity (:func:`histscene.geometry.ransac_sim3`)
+   maps the sub-model into the model;
+3. **one adjustment** (:mod:`histscene.build.joint_bundle`): the photos' poses, focal lengths, principal points
+   and the sub-model's points free, the model's points fixed; residuals are the historic tracks and the
+   cross-temporal correspondences that agree with the current poses (reselected each round). A photo whose own
+   direct correspondences do not agree with its joint pose (fewer than ``min_photo_agreeing``) is taken out and
+   the adjustment repeated;
+4. **support**: a sub-model attaches only with ≥ ``min_similarity_inliers`` 3-D pairs on the similarity and ≥
+   ``min_cross_inliers`` cross-temporal observations within ``max_cross_rmse_px`` after the adjustment; else it
+   attaches nothing (recorded);
+5. each photo's pose, with σ from the adjustment's marginal covariance (:func:`joint_pose_std`), goes through the
+   acceptance rule (:func:`histscene.build.pose_solve.acceptance`).
+
+The joint records are combined with the photo-by-photo ones by :func:`combine`. Nothing here writes a pose for a
+photo that the joint solution does not support: a refused or unattached photo keeps its own record.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from histscene.build.joint_bundle import Adjusted, Observations, adjust
+from histscene.build.matching import verified_matches
+from histscene.build.pose_solve import Registration, acceptance, reprojection
+from histscene.build.refine import pose_std
+from histscene.config import JointConfig, RegisterConfig
+from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3
+
+log = logging.getLogger("histscene.joint")
+
+ROUNDS = 3  # adjustment rounds: cross-temporal observations reselected, disagreeing photos taken out
+
+
+def joint_pose_std(
+    covariance: np.ndarray, params: np.ndarray, start_rotation: np.ndarray
+) -> tuple[float, float, float]:
+    """(centre σ model units, rotation σ °, focal σ px) of one photo from the joint adjustment's covariance.
+
+    The raw Gauss–Newton σ (the same quantity the photo-by-photo refinement reports); the one place a
+    calibration of the joint σ would go.
+    """
+    return pose_std(covariance, params, start_rotation)
+
+
+def match_historic(keeps: dict[str, dict], cfg: RegisterConfig) -> dict[tuple[str, str], np.ndarray]:
+    """Verified matches (K, 2) feature indices between every pair of photos with features (pairwise, as retrieval)."""
+    ids = sorted(i for i, k in keeps.items() if len(k.get("kp", ())) >= cfg.min_pair_inliers)
+    matches = {}
+    for a_i, a in enumerate(ids):
+        for b in ids[a_i + 1 :]:
+            ka, kb = keeps[a], keeps[b]
+            qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], cfg)
+            if len(qa):
+                matches[(a, b)] = np.c_[qa, qb]
+    return matches
+
+
+def reconstruct_submodels(
+    keeps: dict[str, dict], sizes: dict[str, tuple[int, int]], matches: dict, cfg: RegisterConfig, tmp: Path
+) -> list[pycolmap.Reconstruction]:
+    """COLMAP's incremental mapper on the historic matches: the sub-models (image names = photo ids), largest first."""
+    photos = sorted({i for pair in matches for i in pair})
+    tmp.mkdir(parents=True, exist_ok=True)
+    db_path = tmp / "historic.db"
+    db = pycolmap.Database.open(str(db_path))
+    ids = {}
+    try:
+        with pycolmap.DatabaseTransaction(db):
+            for photo in photos:
+                w, h = sizes[photo]
+                cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", 1.2 * max(w, h), w, h)
+                cam.has_prior_focal_length = False  # unknown: the mapper estimates it per photo
+                cam_id = db.write_camera(cam)
+                sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cam_id)
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(sensor)
+                rig_id = db.write_rig(rig)
+                image_id = db.write_image(pycolmap.Image(name=photo, camera_id=cam_id))
+                frame = pycolmap.Frame()
+                frame.rig_id = rig_id
+                frame.add_data_id(pycolmap.data_t(sensor, image_id))
+                db.write_frame(frame)
+                db.write_keypoints(image_id, np.asarray(keeps[photo]["kp"], np.float32))
+                ids[photo] = image_id
+            for (a, b), m in matches.items():
+                m = np.ascontiguousarray(m, dtype=np.uint32)
+                db.write_matches(ids[a], ids[b], m)
+                geom = pycolmap.TwoViewGeometry()
+                geom.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+                geom.inlier_matches = m
+                db.write_two_view_geometry(ids[a], ids[b], geom)
+    finally:
+        db.close()
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = 0
+    opts.num_threads = 1  # deterministic
+    opts.min_model_size = cfg.joint.min_model_photos
+    out = tmp / "models"
+    out.mkdir(exist_ok=True)
+    models = pycolmap.incremental_mapping(str(db_path), str(tmp), str(out), options=opts)
+    return sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
+
+
+def _photo_record(old: Registration, keep: dict) -> Registration:
+    return Registration(
+        width=old.width, height=old.height, feature_scale=old.feature_scale, num_features=len(keep["kp"]),
+        num_matches=old.num_matches, features="sift", num_correspondences=len(keep.get("q", ())),
+    )  # fmt: skip
+
+
+def _direct(keep: dict, street_xyz: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A photo's direct 2-D/3-D correspondences: (uv (K, 2) px, model points (K, 3))."""
+    q, pid = np.asarray(keep.get("q", []), int), np.asarray(keep.get("pid", []), int)
+    if len(q) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    return np.asarray(keep["kp"], float)[q], np.stack([street_xyz[int(p)] for p in pid])
+
+
+def attach(
+    sub: pycolmap.Reconstruction,
+    keeps: dict[str, dict],
+    records: dict[str, Registration],
+    street_xyz: dict[int, np.ndarray],
+    cfg: RegisterConfig,
+    *,
+    metric: bool,
+    ground_z: float,
+) -> tuple[dict[str, Registration], dict]:
+    """One sub-model attached to the model: (a joint record per photo of it, the sub-model's report).
+
+    ``keeps``: per photo its features ``kp`` (N, 2) px and direct correspondences ``q`` (feature) / ``pid`` (model
+    point3D id); ``street_xyz``: point3D id -> (3,) in the model's frame. A sub-model that is not supported gives no
+    records.
+    """
+    jc = cfg.joint
+    images = {im.name: im for im in sub.images.values() if im.has_pose}
+    photos = sorted(images)
+    report: dict = {"photos": photos, "points": sub.num_points3D(), "attached": False}
+    # 3-D pairs (sub-model point, model point) through the photos' features on sub-model tracks
+    pairs = set()
+    for photo in photos:
+        keep, image = keeps[photo], images[photo]
+        for q, pid in zip(np.asarray(keep.get("q", []), int), np.asarray(keep.get("pid", []), int), strict=True):
+            p2d = image.points2D[int(q)]
+            if p2d.has_point3D():
+                pairs.add((int(p2d.point3D_id), int(pid)))
+    report["cross_temporal_3d_pairs"] = len(pairs)
+    if len(pairs) < max(3, jc.min_similarity_inliers):
+        report["reason"] = f"only {len(pairs)} cross-temporal 3-D pairs (need ≥ {jc.min_similarity_inliers})"
+        return {}, report
+    pairs = sorted(pairs)
+    src = np.stack([sub.points3D[a].xyz for a, _ in pairs])
+    dst = np.stack([street_xyz[b] for _, b in pairs])
+    sim, _ = ransac_sim3(src, dst, inlier_threshold=jc.similarity_max_error_m, seed=0, min_inliers=3)
+    n_sim = int((np.linalg.norm(sim.apply(src) - dst, axis=1) < jc.similarity_max_error_m).sum())
+    report["similarity"] = sim.to_dict() | {"inliers": n_sim}
+    if n_sim < jc.min_similarity_inliers:
+        report["reason"] = (
+            f"similarity not supported: {n_sim} of {len(pairs)} cross-temporal 3-D pairs within "
+            f"{jc.similarity_max_error_m} m (need ≥ {jc.min_similarity_inliers})"
+        )
+        return {}, report
+
+    # the sub-model in the model's frame: the adjustment's start
+    point_ids = sorted(sub.points3D)
+    point_index = {pid: i for i, pid in enumerate(point_ids)}
+    points = sim.apply(np.stack([sub.points3D[p].xyz for p in point_ids]))
+    poses = {p: sim.transform_pose(pose_from_rigid3d(images[p].cam_from_world())) for p in photos}
+    intr = {p: np.array(images[p].camera.params[:3], float) for p in photos}
+    track_obs = {}
+    for p in photos:
+        idx = np.array([i for i, p2d in enumerate(images[p].points2D) if p2d.has_point3D()], int)
+        track_obs[p] = (
+            np.array([point_index[images[p].points2D[i].point3D_id] for i in idx], int),
+            np.array([images[p].points2D[i].xy for i in idx], float).reshape(-1, 2),
+        )
+    direct = {p: _direct(keeps[p], street_xyz) for p in photos}
+    active, refused = list(photos), {}
+    result = None
+    for _round in range(ROUNDS):
+        if len(active) < jc.min_model_photos:
+            break
+        result, free, fixed = _adjust_round(active, poses, intr, points, track_obs, direct, records, cfg)
+        for c, p in enumerate(active):
+            poses[p], intr[p] = result.poses[c], result.intrinsics[c]
+        points = result.points
+        agree = {p: _agreeing(direct[p], poses[p], intr[p], cfg.max_error_px) for p in active}
+        bad = [p for p in active if agree[p] < jc.min_photo_agreeing]
+        for p in bad:
+            refused[p] = (
+                f"refused by the joint adjustment: only {agree[p]} of its {len(direct[p][0])} direct 2D-3D matches lie "
+                f"within {cfg.max_error_px} px of its joint pose (need ≥ {jc.min_photo_agreeing})"
+            )
+        active = [p for p in active if p not in bad]
+        if not bad and _round >= 1:
+            break
+    report["refused_photos"] = refused
+    if len(active) < jc.min_model_photos or result is None or len(result.poses) != len(active):
+        report["reason"] = f"{len(active)} photos agree with the joint solution (need ≥ {jc.min_model_photos})"
+        return _refusals(refused, records, keeps), report
+
+    # support of the whole sub-model: cross-temporal observations agreeing after the adjustment
+    tol = cfg.max_error_px
+    cross_ok = result.fixed_error_px <= tol
+    scale = np.array([records[active[c]].feature_scale or 1.0 for c in fixed.cam])
+    n_cross = int(cross_ok.sum())
+    rmse = float(np.sqrt(np.mean((result.fixed_error_px[cross_ok] / scale[cross_ok]) ** 2))) if n_cross else np.inf
+    report.update(cross_temporal_observations=n_cross, cross_temporal_rmse_px=rmse, attached_photos=len(active))
+    if n_cross < jc.min_cross_inliers or rmse > jc.max_cross_rmse_px:
+        report["reason"] = (
+            f"not supported: {n_cross} cross-temporal observations agree with the joint solution (need ≥ "
+            f"{jc.min_cross_inliers}) at an RMSE of {rmse:.2f} px (at most {jc.max_cross_rmse_px})"
+        )
+        return _refusals(refused, records, keeps), report
+    report["attached"] = True
+    out = _refusals(refused, records, keeps)
+    for c, p in enumerate(active):
+        out[p] = _joint_record(c, p, result, free, fixed, records, keeps, cfg, metric=metric, ground_z=ground_z)
+        out[p].joint.update(sub_model_photos=len(active), cross_temporal_sub_model=n_cross, direct_agreeing=agree[p])
+    return out, report
+
+
+def _agreeing(direct: tuple[np.ndarray, np.ndarray], pose: Pose, intr: np.ndarray, tol: float) -> int:
+    uv, xyz = direct
+    if len(uv) == 0:
+        return 0
+    return int((reprojection(pose, *intr, xyz, uv) <= tol).sum())
+
+
+def _adjust_round(
+    active, poses, intr, points, track_obs, direct, records, cfg
+) -> tuple[Adjusted, Observations, Observations]:
+    """One joint adjustment of the ``active`` photos; the cross-temporal observations: direct matches within
+    ``max_error_px`` of the current poses; the historic ones: sub-model observations within it."""
+    tol = cfg.max_error_px
+    f_cam, f_pt, f_uv, x_cam, x_xyz, x_uv = [], [], [], [], [], []
+    for c, p in enumerate(active):
+        pt, uv = track_obs[p]
+        if len(pt):
+            ok = reprojection(poses[p], *intr[p], points[pt], uv) <= tol
+            f_cam.append(np.full(ok.sum(), c))
+            f_pt.append(pt[ok])
+            f_uv.append(uv[ok])
+        duv, dxyz = direct[p]
+        if len(duv):
+            ok = reprojection(poses[p], *intr[p], dxyz, duv) <= tol
+            x_cam.append(np.full(ok.sum(), c))
+            x_xyz.append(dxyz[ok])
+            x_uv.append(duv[ok])
+    f_cam, f_pt = np.concatenate(f_cam or [[]]).astype(int), np.concatenate(f_pt or [[]]).astype(int)
+    f_uv = np.concatenate(f_uv or [np.zeros((0, 2))])
+    x_cam = np.concatenate(x_cam or [[]]).astype(int)
+    x_xyz, x_uv = np.concatenate(x_xyz or [np.zeros((0, 3))]), np.concatenate(x_uv or [np.zeros((0, 2))])
+    # free points seen at least twice; the others stay where they are
+    used, counts = np.unique(f_pt, return_counts=True)
+    keep_pt = used[counts >= 2]
+    remap = np.full(len(points), -1)
+    remap[keep_pt] = np.arange(len(keep_pt))
+    sel = remap[f_pt] >= 0
+    free = Observations(cam=f_cam[sel], point=remap[f_pt[sel]], uv=f_uv[sel])
+    fixed = Observations(cam=x_cam, point=x_xyz, uv=x_uv)
+    sizes = np.array([[records[p].width, records[p].height] for p in active], float)
+    result = adjust(
+        [poses[p] for p in active], np.stack([intr[p] for p in active]), points[keep_pt], free, fixed,
+        pp_sigma_px=cfg.pp_prior_frac * sizes.max(1), pp_centre=sizes / 2.0, loss_px=cfg.joint.loss_px,
+    )  # fmt: skip
+    moved = points.copy()
+    moved[keep_pt] = result.points
+    free_all = Observations(cam=free.cam, point=keep_pt[free.point], uv=free.uv)
+    result = Adjusted(**{**result.__dict__, "points": moved})
+    return result, free_all, fixed
+
+
+def _refusals(refused: dict[str, str], records, keeps) -> dict[str, Registration]:
+    out = {}
+    for p, reason in refused.items():
+        rec = _photo_record(records[p], keeps[p])
+        rec.status, rec.failure_reason = "refused", reason
+        rec.joint = {"status": "refused", "reason": reason}
+        out[p] = rec
+    return out
+
+
+def _joint_record(c, photo, result: Adjusted, free, fixed, records, keeps, cfg, *, metric, ground_z) -> Registration:
+    """The record of one photo of an attached sub-model: pose, intrinsics, σ and counts, then the acceptance rule."""
+    rec = _photo_record(records[photo], keeps[photo])
+    pose, (f, cx, cy) = result.poses[c], result.intrinsics[c]
+    tol = cfg.max_error_px
+    fm, xm = free.cam == c, fixed.cam == c
+    f_ok = result.free_error_px[fm] <= tol
+    x_ok = result.fixed_error_px[xm] <= tol
+    errs = np.r_[result.free_error_px[fm][f_ok], result.fixed_error_px[xm][x_ok]]
+    xyz = np.r_[result.points[free.point[fm][f_ok]], fixed.point[xm][x_ok]]
+    depth = pose.transform(xyz)[:, 2] if len(xyz) else np.zeros(0)
+    centre_std, rot_std, focal_std = joint_pose_std(result.covariance[c], result.params[c], result.start_rotations[c])
+    n_direct = rec.num_correspondences or 0
+    rec.qvec_wxyz, rec.tvec = pose.qvec_wxyz.tolist(), pose.translation.tolist()
+    rec.camera_model, rec.params, rec.focal_px = "SIMPLE_PINHOLE", [float(f), float(cx), float(cy)], float(f)
+    rec.intrinsics_origin = "joint adjustment"
+    rec.num_inliers = rec.num_pose_inliers = len(errs)
+    rec.inlier_ratio = len(errs) / max(n_direct + int(fm.sum()), 1)
+    rec.reproj_rmse_px = float(np.sqrt(np.mean(errs**2))) if len(errs) else float("nan")
+    rec.centre_std_m, rec.rotation_std_deg, rec.focal_std_px = centre_std, rot_std, focal_std
+    rec.depth_spread = (
+        float(np.subtract(*np.percentile(depth, [90, 10])) / np.median(depth)) if len(depth) >= 6 else 0.0
+    )
+    rec.distance_m = float(np.median(depth)) if len(depth) else float("nan")
+    rec.joint = {
+        "cross_temporal_photo": int(x_ok.sum()),
+        "historic_observations": int(f_ok.sum()),
+    }
+    reasons = acceptance(rec, cfg, metric=metric, ground_z=ground_z)
+    rec.status = "refused" if reasons else "registered"
+    rec.failure_reason = ("refused by the acceptance rule: " + "; ".join(reasons)) if reasons else None
+    rec.joint["status"] = rec.status
+    return rec
+
+
+def register_jointly(
+    keeps: dict[str, dict],
+    records: dict[str, Registration],
+    street_xyz: dict[int, np.ndarray],
+    cfg: RegisterConfig,
+    *,
+    metric: bool,
+    ground_z: float,
+    tmp: Path,
+) -> tuple[dict[str, Registration], dict]:
+    """Sub-models of the historic photos, each attached to the model: (joint records by photo id, report).
+
+    ``keeps`` / ``records``: the photo-by-photo features, direct correspondences and records; only photos with
+    both take part. The report says what was matched, reconstructed and attached, and why not.
+    """
+    t0 = time.perf_counter()
+    keeps = {i: k for i, k in keeps.items() if i in records and len(k.get("kp", ()))}
+    matches = match_historic(keeps, cfg)
+    matched = sorted({i for pair in matches for i in pair})
+    report: dict = {
+        "photos_with_features": len(keeps),
+        "matched_pairs": len(matches),
+        "photos_matched": len(matched),
+        "match_seconds": time.perf_counter() - t0,
+        "sub_models": [],
+    }
+    if len(matched) < 2:
+        report["reason"] = (
+            f"no sub-model: {len(matched)} archival photos match another (need ≥ 2 with ≥ {cfg.min_pair_inliers} "
+            "verified matches)"
+        )
+        report["seconds"] = time.perf_counter() - t0
+        return {}, report
+    sizes = {i: (records[i].width, records[i].height) for i in matched}
+    models = reconstruct_submodels(keeps, sizes, matches, cfg, tmp)
+    if not models:
+        report["reason"] = f"the mapper made no sub-model of ≥ {cfg.joint.min_model_photos} photos"
+    out: dict[str, Registration] = {}
+    for k, sub in enumerate(models):
+        recs, sub_report = attach(sub, keeps, records, street_xyz, cfg, metric=metric, ground_z=ground_z)
+        for rec in recs.values():
+            rec.joint["sub_model"] = k
+        out.update({p: r for p, r in recs.items() if p not in out})
+        report["sub_models"].append(sub_report)
+        log.info(
+            f"register: historic sub-model {k} ({len(sub_report['photos'])} photos): "
+            + ("attached" if sub_report["attached"] else f"not attached ({sub_report.get('reason')})")
+        )
+    report["seconds"] = time.perf_counter() - t0
+    return out, report
+
+
+def combine(
+    records: dict[str, Registration], joint: dict[str, Registration], cfg: JointConfig
+) -> tuple[dict[str, Registration], list[str]]:
+    """The photo-by-photo records with the joint ones filled in: (combined records, the photos given a joint pose).
+
+    A joint pose is taken only where it passed the acceptance rule and the photo's own record did not
+    (``combine = "fill"``), or also where both did and the joint σ of centre and rotation are both smaller
+    (``"fill+better"``). Every other photo keeps its own record, with the joint attempt noted in ``joint``.
+    """
+    out, taken = dict(records), []
+    for photo, j in joint.items():
+        alone = records[photo]
+        better = (
+            cfg.combine == "fill+better"
+            and alone.status == "registered"
+            and j.centre_std_m is not None
+            and (alone.centre_std_m is None or j.centre_std_m < alone.centre_std_m)
+            and (alone.rotation_std_deg is None or j.rotation_std_deg < alone.rotation_std_deg)
+        )
+        attempt = dict(j.joint or {}) | {
+            "status": j.status, "failure_reason": j.failure_reason, "centre_std_m": j.centre_std_m,
+            "rotation_std_deg": j.rotation_std_deg, "qvec_wxyz": j.qvec_wxyz, "tvec": j.tvec,
+        }  # fmt: skip
+        if j.status == "registered" and (alone.status != "registered" or better):
+            j.alone_attempt = {
+                "status": alone.status, "failure_reason": alone.failure_reason, "num_inliers": alone.num_inliers,
+                "centre_std_m": alone.centre_std_m, "rotation_std_deg": alone.rotation_std_deg,
+            }  # fmt: skip
+            j.joint = attempt
+            out[photo] = j
+            taken.append(photo)
+        else:
+            kept = Registration.from_json(alone.to_json())
+            kept.joint = attempt
+            out[photo] = kept
+    return out, taken
