@@ -221,6 +221,7 @@ class JointConfig:
     """``[build.register.joint]``: the archival photos reconstructed together, attached in one adjustment."""
 
     enabled: bool = False  # reconstruct the historic photos among themselves and attach the sub-model(s)
+    pairs_per_photo: int = 8  # photos each is matched with (most descriptor votes; 0: every pair)
     min_model_photos: int = 2  # photos a sub-model needs to be attached
     similarity_max_error_m: float = 2.0  # RANSAC inlier bound of the sub-model -> model similarity, model units (m)
     min_similarity_inliers: int = 12  # cross-temporal 3-D pairs that must agree with the similarity, at least

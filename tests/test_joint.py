@@ -99,7 +99,7 @@ def test_attached_submodel_recovers_similarity_and_poses(tmp_path):
 def _matches(keeps, cfg):
     from histscene.build.joint import match_historic
 
-    return match_historic(keeps, cfg)
+    return match_historic(keeps, cfg)[0]
 
 
 def test_submodel_with_one_wrong_photo_refuses_that_photo(tmp_path):
@@ -166,3 +166,19 @@ def test_combine_modes(combine_mode):
     combined, taken = combine({"a": alone}, {"a": joint}, JointConfig(combine=combine_mode))
     assert taken == ([] if combine_mode == "fill" else ["a"])
     assert combined["a"].centre_std_m == (0.8 if combine_mode == "fill" else 0.2)
+
+
+def test_candidate_pairs_vote_for_overlapping_photos():
+    from histscene.build.joint import candidate_pairs
+
+    keeps, _, _, _ = _scene(5)
+    rng = np.random.default_rng(2)
+    for extra in ("x0", "x1"):  # photos of something else: random descriptors
+        keeps[extra] = {"kp": rng.uniform(0, W, (600, 2)), "desc": rng.integers(0, 255, (600, 128)).astype(np.uint8)}
+    ids = sorted(keeps)
+    pairs = candidate_pairs(keeps, ids, 2)
+    facade = [i for i in ids if i.startswith("h")]
+    for photo in facade:  # each facade photo's two best partners are facade photos
+        assert sum(1 for p in pairs if photo in p and set(p) <= set(facade)) >= 2, (photo, pairs)
+    assert len(pairs) <= 2 * len(ids) < len(ids) * (len(ids) - 1) // 2
+    assert len(candidate_pairs(keeps, ids, 0)) == len(ids) * (len(ids) - 1) // 2

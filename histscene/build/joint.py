@@ -32,6 +32,7 @@ import logging
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
@@ -58,17 +59,51 @@ def joint_pose_std(
     return pose_std(covariance, params, start_rotation)
 
 
-def match_historic(keeps: dict[str, dict], cfg: RegisterConfig) -> dict[tuple[str, str], np.ndarray]:
-    """Verified matches (K, 2) feature indices between every pair of photos with features (pairwise, as retrieval)."""
+def candidate_pairs(keeps: dict[str, dict], ids: list[str], per_photo: int, *, k: int = 8) -> set[tuple[str, str]]:
+    """The photo pairs worth matching: each photo with the ``per_photo`` others its descriptors vote for most.
+
+    One FLANN index over every photo's descriptors; each descriptor votes for the other photos among its ``k``
+    nearest neighbours that are nearer than 0.8 × the ``k``-th (the background distance), once per photo.
+    Votes are summed both ways. ``per_photo`` ≤ 0 or ≥ the number of other photos: every pair.
+    """
+    if per_photo <= 0 or per_photo >= len(ids) - 1:
+        return {(a, b) for n, a in enumerate(ids) for b in ids[n + 1 :]}
+    desc = np.concatenate([keeps[i]["desc"] for i in ids]).astype(np.float32)
+    owner = np.concatenate([np.full(len(keeps[i]["desc"]), n) for n, i in enumerate(ids)])
+    cv2.setRNGSeed(0)  # FLANN's randomised kd-trees: the same votes on every run
+    index = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 32})
+    index.add([desc])
+    index.train()
+    votes = np.zeros((len(ids), len(ids)))
+    for n, photo in enumerate(ids):
+        for neigh in index.knnMatch(keeps[photo]["desc"].astype(np.float32), k=k):
+            if len(neigh) < k:
+                continue
+            bound = 0.8 * neigh[-1].distance
+            hit = {int(owner[m.trainIdx]) for m in neigh[:-1] if m.distance < bound} - {n}
+            for o in hit:
+                votes[n, o] += 1
+    votes = votes + votes.T
+    pairs = set()
+    for n, photo in enumerate(ids):
+        for o in np.argsort(-votes[n], kind="stable")[:per_photo]:
+            if o != n and votes[n, o] > 0:
+                pairs.add(tuple(sorted((photo, ids[o]))))
+    return pairs
+
+
+def match_historic(keeps: dict[str, dict], cfg: RegisterConfig) -> tuple[dict[tuple[str, str], np.ndarray], int]:
+    """Verified matches (K, 2) feature indices between the candidate pairs of photos (pairwise, as retrieval),
+    and the number of candidate pairs matched."""
     ids = sorted(i for i, k in keeps.items() if len(k.get("kp", ())) >= cfg.min_pair_inliers)
     matches = {}
-    for a_i, a in enumerate(ids):
-        for b in ids[a_i + 1 :]:
-            ka, kb = keeps[a], keeps[b]
-            qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], cfg)
-            if len(qa):
-                matches[(a, b)] = np.c_[qa, qb]
-    return matches
+    candidates = sorted(candidate_pairs(keeps, ids, cfg.joint.pairs_per_photo)) if len(ids) >= 2 else []
+    for a, b in candidates:
+        ka, kb = keeps[a], keeps[b]
+        qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], cfg)
+        if len(qa):
+            matches[(a, b)] = np.c_[qa, qb]
+    return matches, len(candidates)
 
 
 def reconstruct_submodels(
@@ -349,10 +384,11 @@ def register_jointly(
     """
     t0 = time.perf_counter()
     keeps = {i: k for i, k in keeps.items() if i in records and len(k.get("kp", ()))}
-    matches = match_historic(keeps, cfg)
+    matches, n_candidates = match_historic(keeps, cfg)
     matched = sorted({i for pair in matches for i in pair})
     report: dict = {
         "photos_with_features": len(keeps),
+        "candidate_pairs": n_candidates,
         "matched_pairs": len(matches),
         "photos_matched": len(matched),
         "match_seconds": time.perf_counter() - t0,
