@@ -125,10 +125,93 @@ def _fill_better(per_photo: dict) -> dict:
     }
 
 
+def offline_variant(scene_dir: Path, overrides: dict[str, str]) -> dict:
+    """The joint step alone, rerun with ``[build.register.joint]`` overrides on a register stage's saved features.
+
+    Same code path as the register stage's joint step (:func:`histscene.build.joint.register_jointly`, then
+    :func:`~histscene.build.joint.combine`) on the photo-by-photo records and features in ``registration/work``;
+    nothing of the scene folder is changed. Errors against the exact truth, ENU.
+    """
+    import dataclasses
+    import tempfile
+
+    from histscene.build.audit import FALSE_REGISTRATION
+    from histscene.build.joint import combine, register_jointly
+    from histscene.build.point_index import PointIndex
+    from histscene.build.pose_solve import Registration
+    from histscene.build.propagation import load_keep
+    from histscene.build.register import ground_height
+    from histscene.config import get_scene_config
+    from histscene.io import load_model
+
+    layout = SceneLayout(scene_dir)
+    cfg = get_scene_config(str(scene_dir / "config.toml")).build.register
+    jc = cfg.joint
+    values = {k: type(getattr(jc, k))(v) if not isinstance(getattr(jc, k), bool) else v == "true"
+              for k, v in overrides.items()}  # fmt: skip
+    cfg = dataclasses.replace(cfg, joint=dataclasses.replace(jc, **values))
+    model = load_model(layout, frame="enu")
+    index = PointIndex.build(model, layout.database)
+    records, keeps = {}, {}
+    for f in sorted(layout.registration_work.glob("*.json")):
+        records[f.stem] = Registration.from_json(read_json(f))
+        keeps[f.stem] = load_keep(f.with_suffix(".npz"))
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory() as tmp:
+        joint, report = register_jointly(
+            {k: v for k, v in keeps.items() if v is not None}, records, index.xyz, cfg, metric=True,
+            ground_z=ground_height(model), tmp=Path(tmp),
+        )  # fmt: skip
+    combined, taken = combine(records, joint, cfg.joint)
+    truth, kind = _truth(layout)
+    est = {i: r.pose() for i, r in combined.items() if r.status == "registered"}
+    err = _errors(est, truth)
+    false = err[(err.rot_deg > FALSE_REGISTRATION[0]) | (err.centre_m > FALSE_REGISTRATION[1])]
+    attempts = {}
+    for photo, j in joint.items():
+        row = {"kind": kind.get(photo), "status": j.status, "reason": j.failure_reason}
+        row.update(alone=records[photo].status, centre_std_m=j.centre_std_m, rotation_std_deg=j.rotation_std_deg)
+        if j.qvec_wxyz is not None:
+            e = _errors({photo: j.pose()}, truth).iloc[0]
+            row.update(rot_err_deg=float(e.rot_deg), centre_err_m=float(e.centre_m))
+        attempts[photo] = row
+    return {
+        "overrides": overrides,
+        "registered": len(est),
+        "registered_jointly": sorted(taken),
+        "false_registrations": false.image_id.tolist(),
+        "rotation_err_deg_median_enu": float(err.rot_deg.median()) if len(err) else None,
+        "centre_err_m_median_enu": float(err.centre_m.median()) if len(err) else None,
+        "joint_seconds": report["seconds"],
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg(),
+        "joint_report": report,
+        "joint_attempts": attempts,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--root", type=Path, required=True, help="folder with a built demo (built there if absent)")
+    ap.add_argument(
+        "--offline-variant", nargs="+", metavar="KEY=VALUE",
+        help="instead: rerun only the joint step on ROOT-joint-on/demo's saved features with these "
+        "[build.register.joint] overrides; added to the results file under offline_variants",
+    )  # fmt: skip
     args = ap.parse_args()
+    if args.offline_variant:
+        scene_dir = args.root.with_name(args.root.name + "-joint-on") / "demo"
+        overrides = dict(kv.split("=", 1) for kv in args.offline_variant)
+        path = RESULTS / "joint_demo.json"
+        result = read_json(path)
+        variant = offline_variant(scene_dir, overrides)
+        variant["command"] = f"python benchmark/bench_joint.py --root {args.root} --offline-variant " + " ".join(
+            args.offline_variant
+        )
+        result.setdefault("offline_variants", []).append(variant)
+        write_json(path, result)
+        print(f"added a variant to {path}")
+        return
     base = args.root
     built = None
     if not (base / "demo" / "stages" / "audit.done.json").exists():

@@ -28,6 +28,7 @@ photo that the joint solution does not support: a refused or unattached photo ke
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -95,12 +96,16 @@ def candidate_pairs(keeps: dict[str, dict], ids: list[str], per_photo: int, *, k
 def match_historic(keeps: dict[str, dict], cfg: RegisterConfig) -> tuple[dict[tuple[str, str], np.ndarray], int]:
     """Verified matches (K, 2) feature indices between the candidate pairs of photos (pairwise, as retrieval),
     and the number of candidate pairs matched."""
-    ids = sorted(i for i, k in keeps.items() if len(k.get("kp", ())) >= cfg.min_pair_inliers)
+    jc = cfg.joint
+    ids = sorted(i for i, k in keeps.items() if len(k.get("kp", ())) >= jc.min_pair_inliers)
+    gate = dataclasses.replace(
+        cfg, min_pair_inliers=jc.min_pair_inliers, min_pair_inlier_ratio=jc.min_pair_inlier_ratio
+    )
     matches = {}
     candidates = sorted(candidate_pairs(keeps, ids, cfg.joint.pairs_per_photo)) if len(ids) >= 2 else []
     for a, b in candidates:
         ka, kb = keeps[a], keeps[b]
-        qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], cfg)
+        qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], gate)
         if len(qa):
             matches[(a, b)] = np.c_[qa, qb]
     return matches, len(candidates)
@@ -396,7 +401,7 @@ def register_jointly(
     }
     if len(matched) < 2:
         report["reason"] = (
-            f"no sub-model: {len(matched)} archival photos match another (need ≥ 2 with ≥ {cfg.min_pair_inliers} "
+            f"no sub-model: {len(matched)} archival photos match another (need ≥ 2 with ≥ {cfg.joint.min_pair_inliers} "
             "verified matches)"
         )
         report["seconds"] = time.perf_counter() - t0
