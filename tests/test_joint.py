@@ -182,3 +182,13 @@ def test_candidate_pairs_vote_for_overlapping_photos():
         assert sum(1 for p in pairs if photo in p and set(p) <= set(facade)) >= 2, (photo, pairs)
     assert len(pairs) <= 2 * len(ids) < len(ids) * (len(ids) - 1) // 2
     assert len(candidate_pairs(keeps, ids, 0)) == len(ids) * (len(ids) - 1) // 2
+
+
+def test_cross_temporal_correspondences_join_direct_and_guided_inliers():
+    from histscene.build.joint import cross_temporal
+
+    keep = {"q": np.array([3, 1, 3]), "pid": np.array([30, 10, 30]), "inlier_q": np.array([1, 7]),
+            "inlier_pid": np.array([10, 70])}  # fmt: skip
+    q, pid = cross_temporal(keep)
+    assert sorted(zip(q.tolist(), pid.tolist(), strict=True)) == [(1, 10), (3, 30), (7, 70)]
+    assert len(cross_temporal({"kp": np.zeros((0, 2))})[0]) == 0

@@ -157,16 +157,33 @@ def reconstruct_submodels(
     return sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
 
 
-def _photo_record(old: Registration, keep: dict) -> Registration:
+def _photo_record(old: Registration, keep: dict, guided: bool) -> Registration:
     return Registration(
         width=old.width, height=old.height, feature_scale=old.feature_scale, num_features=len(keep["kp"]),
-        num_matches=old.num_matches, features="sift", num_correspondences=len(keep.get("q", ())),
+        num_matches=old.num_matches, features="sift", num_correspondences=len(cross_temporal(keep, guided)[0]),
     )  # fmt: skip
 
 
-def _direct(keep: dict, street_xyz: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """A photo's direct 2-D/3-D correspondences: (uv (K, 2) px, model points (K, 3))."""
-    q, pid = np.asarray(keep.get("q", []), int), np.asarray(keep.get("pid", []), int)
+def cross_temporal(keep: dict, guided: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A photo's cross-temporal 2-D/3-D correspondences from its per-photo registration: (features (K,), point3D
+    ids (K,)), unique pairs.
+
+    Its direct matches (``q``/``pid``) and, with ``guided``, where a pose was found, that pose's PnP inliers after
+    guided matching (``inlier_q``/``inlier_pid``; those of a refused pose too: the joint adjustment keeps only the
+    ones within ``max_error_px`` of the joint pose).
+    """
+    extra = ("inlier_q", "inlier_pid") if guided else ("-", "-")
+    q = np.r_[np.asarray(keep.get("q", []), int), np.asarray(keep.get(extra[0], []), int)]
+    pid = np.r_[np.asarray(keep.get("pid", []), int), np.asarray(keep.get(extra[1], []), int)]
+    if len(q) == 0:
+        return q, pid
+    pairs = np.unique(np.c_[q, pid], axis=0)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _direct(keep: dict, street_xyz: dict[int, np.ndarray], guided: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A photo's cross-temporal correspondences as (uv (K, 2) px, model points (K, 3))."""
+    q, pid = cross_temporal(keep, guided)
     if len(q) == 0:
         return np.zeros((0, 2)), np.zeros((0, 3))
     return np.asarray(keep["kp"], float)[q], np.stack([street_xyz[int(p)] for p in pid])
@@ -196,7 +213,7 @@ def attach(
     pairs = set()
     for photo in photos:
         keep, image = keeps[photo], images[photo]
-        for q, pid in zip(np.asarray(keep.get("q", []), int), np.asarray(keep.get("pid", []), int), strict=True):
+        for q, pid in zip(*cross_temporal(keep, jc.guided_inliers), strict=True):
             p2d = image.points2D[int(q)]
             if p2d.has_point3D():
                 pairs.add((int(p2d.point3D_id), int(pid)))
@@ -230,7 +247,7 @@ def attach(
             np.array([point_index[images[p].points2D[i].point3D_id] for i in idx], int),
             np.array([images[p].points2D[i].xy for i in idx], float).reshape(-1, 2),
         )
-    direct = {p: _direct(keeps[p], street_xyz) for p in photos}
+    direct = {p: _direct(keeps[p], street_xyz, jc.guided_inliers) for p in photos}
     active, refused = list(photos), {}
     result = None
     for _round in range(ROUNDS):
@@ -253,7 +270,7 @@ def attach(
     report["refused_photos"] = refused
     if len(active) < jc.min_model_photos or result is None or len(result.poses) != len(active):
         report["reason"] = f"{len(active)} photos agree with the joint solution (need ≥ {jc.min_model_photos})"
-        return _refusals(refused, records, keeps), report
+        return _refusals(refused, records, keeps, jc.guided_inliers), report
 
     # support of the whole sub-model: cross-temporal observations agreeing after the adjustment
     tol = cfg.max_error_px
@@ -267,9 +284,9 @@ def attach(
             f"not supported: {n_cross} cross-temporal observations agree with the joint solution (need ≥ "
             f"{jc.min_cross_inliers}) at an RMSE of {rmse:.2f} px (at most {jc.max_cross_rmse_px})"
         )
-        return _refusals(refused, records, keeps), report
+        return _refusals(refused, records, keeps, jc.guided_inliers), report
     report["attached"] = True
-    out = _refusals(refused, records, keeps)
+    out = _refusals(refused, records, keeps, jc.guided_inliers)
     for c, p in enumerate(active):
         out[p] = _joint_record(c, p, result, free, fixed, records, keeps, cfg, metric=metric, ground_z=ground_z)
         out[p].joint.update(sub_model_photos=len(active), cross_temporal_sub_model=n_cross, direct_agreeing=agree[p])
@@ -327,10 +344,10 @@ def _adjust_round(
     return result, free_all, fixed
 
 
-def _refusals(refused: dict[str, str], records, keeps) -> dict[str, Registration]:
+def _refusals(refused: dict[str, str], records, keeps, guided: bool) -> dict[str, Registration]:
     out = {}
     for p, reason in refused.items():
-        rec = _photo_record(records[p], keeps[p])
+        rec = _photo_record(records[p], keeps[p], guided)
         rec.status, rec.failure_reason = "refused", reason
         rec.joint = {"status": "refused", "reason": reason}
         out[p] = rec
@@ -339,7 +356,7 @@ def _refusals(refused: dict[str, str], records, keeps) -> dict[str, Registration
 
 def _joint_record(c, photo, result: Adjusted, free, fixed, records, keeps, cfg, *, metric, ground_z) -> Registration:
     """The record of one photo of an attached sub-model: pose, intrinsics, σ and counts, then the acceptance rule."""
-    rec = _photo_record(records[photo], keeps[photo])
+    rec = _photo_record(records[photo], keeps[photo], cfg.joint.guided_inliers)
     pose, (f, cx, cy) = result.poses[c], result.intrinsics[c]
     tol = cfg.max_error_px
     fm, xm = free.cam == c, fixed.cam == c
