@@ -224,7 +224,7 @@ class JointConfig:
     pairs_per_photo: int = 8  # photos each is matched with (most descriptor votes; 0: every pair)
     min_pair_inliers: int = 20  # a historic pair counts with this many fundamental-matrix inliers
     min_pair_inlier_ratio: float = 0.35  # ... and this share of its ratio-test matches
-    guided_inliers: bool = True  # cross-temporal: also the per-photo pose's PnP inliers after guided matching
+    guided_inliers: bool = False  # cross-temporal: also the per-photo pose's PnP inliers after guided matching
     min_model_photos: int = 2  # photos a sub-model needs to be attached
     similarity_max_error_m: float = 2.0  # RANSAC inlier bound of the sub-model -> model similarity, model units (m)
     min_similarity_inliers: int = 12  # cross-temporal 3-D pairs that must agree with the similarity, at least

@@ -261,8 +261,8 @@ def attach(
         bad = [p for p in active if agree[p] < jc.min_photo_agreeing]
         for p in bad:
             refused[p] = (
-                f"refused by the joint adjustment: only {agree[p]} of its {len(direct[p][0])} direct 2D-3D matches lie "
-                f"within {cfg.max_error_px} px of its joint pose (need ≥ {jc.min_photo_agreeing})"
+                f"refused by the joint adjustment: only {agree[p]} of its {len(direct[p][0])} cross-temporal 2D-3D "
+                f"matches lie within {cfg.max_error_px} px of its joint pose (need ≥ {jc.min_photo_agreeing})"
             )
         active = [p for p in active if p not in bad]
         if not bad and _round >= 1:
