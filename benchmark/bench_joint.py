@@ -44,13 +44,25 @@ def _build(args: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def _run(base: Path, out: Path, extra_toml: str) -> dict:
-    """Copy the built demo to ``out``, rerun its register stage with ``extra_toml`` added to its config."""
+def _config_with_joint(path: Path, joint: dict) -> str:
+    """The scene config at ``path`` with ``[build.register.joint]`` fields set, as TOML."""
+    import dataclasses
+
+    from histscene.config import dump_toml, get_scene_config
+
+    scene = get_scene_config(str(path))
+    reg = scene.build.register
+    reg = dataclasses.replace(reg, joint=dataclasses.replace(reg.joint, **joint))
+    return dump_toml(dataclasses.replace(scene, build=dataclasses.replace(scene.build, register=reg)))
+
+
+def _run(base: Path, out: Path, joint: dict) -> dict:
+    """Copy the built demo to ``out``, rerun its register stage with ``[build.register.joint]`` set to ``joint``."""
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(base / "demo", out / "demo")
     cfg = out / "demo.toml"
-    cfg.write_text((base / "demo" / "config.toml").read_text() + "\n" + extra_toml)
+    cfg.write_text(_config_with_joint(base / "demo" / "config.toml", joint))
     load_before = os.getloadavg()
     wall = _build([str(cfg), "--root", str(out), "--only", "register", "split", "audit", "--overwrite"])
     layout = SceneLayout(out / "demo")
@@ -58,7 +70,7 @@ def _run(base: Path, out: Path, extra_toml: str) -> dict:
     audit = read_json(layout.audit)
     h = audit["historic"]
     summary = {
-        "config_added": extra_toml.strip() or "(defaults)",
+        "build.register.joint": joint or "(defaults)",
         "registered": h["registered"],
         "registered_seeing_landmark": h["registered_seeing_landmark"],
         "see_landmark": h["see_landmark"],
@@ -216,8 +228,8 @@ def main() -> None:
     built = None
     if not (base / "demo" / "stages" / "audit.done.json").exists():
         built = {"load_average_before": os.getloadavg(), "seconds": _build(["demo", "--root", str(base)])}
-    off = _run(base, base.with_name(base.name + "-joint-off"), "")
-    on = _run(base, base.with_name(base.name + "-joint-on"), "[build.register.joint]\nenabled = true\n")
+    off = _run(base, base.with_name(base.name + "-joint-off"), {})
+    on = _run(base, base.with_name(base.name + "-joint-on"), {"enabled": True})
     per_photo = _per_photo(on, off)
     joint = read_json(on["layout"].registration_joint)
     distant = {p: r for p, r in per_photo.items() if r["kind"] == "distant"}

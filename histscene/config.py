@@ -226,6 +226,8 @@ class JointConfig:
     min_pair_inlier_ratio: float = 0.35  # ... and this share of its ratio-test matches
     guided_inliers: bool = False  # cross-temporal: also the per-photo pose's PnP inliers after guided matching
     min_model_photos: int = 2  # photos a sub-model needs to be attached
+    mapper_init_min_inliers: int = 100  # COLMAP mapper: verified matches of a sub-model's first pair, at least
+    mapper_init_min_angle_deg: float = 16.0  # COLMAP mapper: median triangulation angle of that pair, degrees
     similarity_max_error_m: float = 2.0  # RANSAC inlier bound of the sub-model -> model similarity, model units (m)
     min_similarity_inliers: int = 12  # cross-temporal 3-D pairs that must agree with the similarity, at least
     min_cross_inliers: int = 30  # cross-temporal observations of the sub-model agreeing after the adjustment

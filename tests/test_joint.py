@@ -192,3 +192,16 @@ def test_cross_temporal_correspondences_join_direct_and_guided_inliers():
     q, pid = cross_temporal(keep)
     assert sorted(zip(q.tolist(), pid.tolist(), strict=True)) == [(1, 10), (3, 30), (7, 70)]
     assert len(cross_temporal({"kp": np.zeros((0, 2))})[0]) == 0
+
+
+def test_byte_identical_duplicate_is_left_out(tmp_path):
+    keeps, records, street_xyz, _ = _scene(4)
+    keeps["h3"] = {k: v.copy() for k, v in keeps["h0"].items()}  # the same scan twice
+    cfg = RegisterConfig()
+    out, report = register_jointly(
+        keeps, records, street_xyz, cfg, metric=True, ground_z=0.0, tmp=tmp_path, duplicates={"h3": "h0"}
+    )
+    assert report["duplicates_left_out"] == {"h3": "h0"} and "h3" not in out
+    assert "h3" not in report["sub_models"][0]["photos"]
+    combined, _ = combine(records, out, cfg.joint)
+    assert combined["h3"].status == "failed" and combined["h3"].qvec_wxyz is None

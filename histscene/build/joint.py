@@ -151,6 +151,8 @@ def reconstruct_submodels(
     opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = 0
     opts.num_threads = 1  # deterministic
     opts.min_model_size = cfg.joint.min_model_photos
+    opts.mapper.init_min_num_inliers = cfg.joint.mapper_init_min_inliers
+    opts.mapper.init_min_tri_angle = cfg.joint.mapper_init_min_angle_deg
     out = tmp / "models"
     out.mkdir(exist_ok=True)
     models = pycolmap.incremental_mapping(str(db_path), str(tmp), str(out), options=opts)
@@ -398,18 +400,23 @@ def register_jointly(
     metric: bool,
     ground_z: float,
     tmp: Path,
+    duplicates: dict[str, str] | None = None,
 ) -> tuple[dict[str, Registration], dict]:
     """Sub-models of the historic photos, each attached to the model: (joint records by photo id, report).
 
     ``keeps`` / ``records``: the photo-by-photo features, direct correspondences and records; only photos with
-    both take part. The report says what was matched, reconstructed and attached, and why not.
+    both take part. ``duplicates``: photo id -> the byte-identical photo it duplicates; a duplicate is left out
+    (it would add the same observations twice) and keeps its own record. The report says what was matched,
+    reconstructed and attached, and why not.
     """
     t0 = time.perf_counter()
-    keeps = {i: k for i, k in keeps.items() if i in records and len(k.get("kp", ()))}
+    duplicates = {d: p for d, p in (duplicates or {}).items() if d in keeps}
+    keeps = {i: k for i, k in keeps.items() if i in records and len(k.get("kp", ())) and i not in duplicates}
     matches, n_candidates = match_historic(keeps, cfg)
     matched = sorted({i for pair in matches for i in pair})
     report: dict = {
         "photos_with_features": len(keeps),
+        "duplicates_left_out": duplicates,
         "candidate_pairs": n_candidates,
         "matched_pairs": len(matches),
         "photos_matched": len(matched),

@@ -341,6 +341,7 @@ def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, R
     records on disk stay the photo-by-photo ones. Report: ``registration/joint.json``.
     """
     from histscene.build.joint import combine, register_jointly
+    from histscene.build.rigs import duplicate_primary
 
     cfg = ctx.cfg
     if not cfg.joint.enabled or cfg.naive:
@@ -352,10 +353,14 @@ def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, R
     keeps = {i: k for i in records if (k := load_keep(ctx.layout.registration_work / f"{i}.npz")) is not None}
     if ctx.index is None:
         ctx.index = PointIndex.build(ctx.model, ctx.layout.database)
+    manifest = read_manifest(ctx.layout, "historic")
+    ids = dict(zip(manifest["path"], manifest["image_id"], strict=True))
+    duplicates = {ids[d]: ids[p] for d, p in duplicate_primary(manifest).items()}  # byte-identical photos
     with tempfile.TemporaryDirectory(dir=ctx.layout.registration_work.parent) as tmp:
         joint, report = register_jointly(
-            keeps, records, ctx.index.xyz, cfg, metric=ctx.metric, ground_z=ctx.ground_z, tmp=Path(tmp)
-        )
+            keeps, records, ctx.index.xyz, cfg, metric=ctx.metric, ground_z=ctx.ground_z, tmp=Path(tmp),
+            duplicates=duplicates,
+        )  # fmt: skip
     combined, taken = combine(records, joint, cfg.joint)
     for photo in taken:
         rec, j = combined[photo], combined[photo].joint
