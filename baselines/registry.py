@@ -28,11 +28,24 @@ BASELINES: dict[str, str] = {
     "retrieval": "baselines.retrieval:predict",  # pose of the most similar contemporary image (global descriptor)
     "sift_pnp": "baselines.sift_pnp:predict",  # SIFT matches to the sparse model + PnP-RANSAC
     "no_adaptation": "baselines.no_adaptation:predict",  # ray-query localiser on the historic tokens as they are
+    # image translation of the query (histscene.adapt.pixel), then the no_adaptation localiser
+    "cyclegan": "baselines.pixel:cyclegan",
+    "cut": "baselines.pixel:cut",
+    "unit": "baselines.pixel:unit",
+    "munit": "baselines.pixel:munit",
+    # the same rows refined by iNeRF against the TensoRF render (histscene.localise.inerf)
+    "no_adaptation+inerf": "baselines.pixel:predict_no_adaptation_inerf",
+    "cyclegan+inerf": "baselines.pixel:cyclegan_inerf",
+    "cut+inerf": "baselines.pixel:cut_inerf",
+    "unit+inerf": "baselines.pixel:unit_inerf",
+    "munit+inerf": "baselines.pixel:munit_inerf",
 }
 # baselines that ARE the ground-truth pipeline (the build's registration): their predictions carry metadata
 # "ground_truth_pipeline": true, and the evaluator marks their score on that pipeline's own truth circular
 GROUND_TRUTH_PIPELINE: frozenset[str] = frozenset({"sift_pnp"})
-NEEDS_NEURAL_SCENE = {"no_adaptation"}  # run `histscene neural <scene>` before these
+# run `histscene neural <scene>` before these
+PIXEL_BASELINES = ("cyclegan", "cut", "unit", "munit")  # image translation before the localiser
+NEEDS_NEURAL_SCENE = {"no_adaptation", *PIXEL_BASELINES} | {n for n in BASELINES if n.endswith("+inerf")}
 
 
 @dataclass(kw_only=True)

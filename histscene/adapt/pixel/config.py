@@ -57,7 +57,7 @@ class PixelConfig:
 def _presets(model: str, full_blocks: int, lr: float) -> dict[str, PixelConfig]:
     return {
         "tiny": PixelConfig(name="tiny", model=model, size=32, width=8, res_blocks=1, disc_width=8, disc_layers=2,
-                            style_dim=4, nce_patches=16, steps=4, batch_size=2, min_images=2, lr=lr),
+                            style_dim=4, nce_patches=16, steps=4, batch_size=2, min_images=2, lr=lr, cpu_threads=1),
         "cpu": PixelConfig(name="cpu", model=model, size=128, width=32, res_blocks=3, disc_width=32, disc_layers=3,
                            steps=2000, batch_size=1, lr=lr),
         "full": PixelConfig(name="full", model=model, size=256, width=64, res_blocks=full_blocks, disc_width=64,

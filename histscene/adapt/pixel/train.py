@@ -127,6 +127,7 @@ def train_translator(
     threads = torch.get_num_threads()
     if cfg.cpu_threads and dev.type == "cpu":
         torch.set_num_threads(cfg.cpu_threads)
+    denormal = dev.type == "cpu" and torch.set_flush_denormal(True)  # denormal floats are slow on x86 CPUs
     try:
         h_ims = [prepare(im, cfg.size) for im in historic]
         m_ims = [prepare(im, cfg.size) for im in targets]
@@ -171,6 +172,8 @@ def train_translator(
         seconds = time.perf_counter() - t0
     finally:
         torch.set_num_threads(threads)
+        if denormal:
+            torch.set_flush_denormal(False)
     log.info("%s (%s) trained %d steps in %.1f s", cfg.model, cfg.name, cfg.steps, seconds)
     tr = Translator(model, cfg, scene=scene, history=history, device=dev)
     tr.train_seconds = seconds
