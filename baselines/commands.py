@@ -37,8 +37,10 @@ def _list(args) -> int:
     from baselines.registry import BASELINES, get_baseline
 
     for name in BASELINES:
-        doc = get_baseline(name).__module__ and __import__(BASELINES[name].split(":")[0], fromlist=["x"]).__doc__
-        print(f"{name:<12} {doc.strip().splitlines()[0] if doc else ''}")
+        # a function's own one-line ``summary`` (several rows in one module), else the module's first line
+        doc = getattr(get_baseline(name), "summary", None)
+        doc = doc or __import__(BASELINES[name].split(":")[0], fromlist=["x"]).__doc__
+        print(f"{name:<20} {doc.strip().splitlines()[0] if doc else ''}")
     return 0
 
 

@@ -196,7 +196,7 @@ def predict_no_adaptation_inerf(
     inerf_preset: str = "cpu",
     inerf_steps: int | None = None,
 ) -> BaselineOutput:
-    """*no_adaptation* (the historic tokens as they are), then iNeRF."""
+    """The no_adaptation row, pose refined by iNeRF (grey photometric loss against the TensoRF render)."""
     from baselines.no_adaptation import predict
 
     require_neural_scene(layout)
@@ -206,11 +206,18 @@ def predict_no_adaptation_inerf(
     return refine_all(scene, out, inerf_preset=inerf_preset, inerf_steps=inerf_steps)
 
 
+predict_no_adaptation_inerf.summary = predict_no_adaptation_inerf.__doc__
+
+
 def _row(model: str, inerf: bool):
     def predict(**options) -> BaselineOutput:
         return predict_pixel(model=model, inerf=inerf, **options)
 
-    predict.__doc__ = f"Image {model} + the no-adaptation localiser" + (" + iNeRF" if inerf else "")
+    what = {"cyclegan": "CycleGAN", "cut": "CUT", "unit": "UNIT", "munit": "MUNIT"}[model]
+    predict.summary = f"Img. {what} row: the query translated by {what}, then the no_adaptation localiser" + (
+        "; pose refined by iNeRF (grey photometric loss against the TensoRF render)" if inerf else ""
+    )
+    predict.__doc__ = predict.summary
     return predict
 
 
