@@ -45,7 +45,9 @@ def bench_translation(args) -> tuple[dict, Path]:
     from histscene.adapt.pixel import get_preset, train_translator
 
     full = get_preset(args.model, args.preset)
-    cfg = dataclasses.replace(full, steps=args.steps, decay_from=1.0, min_images=1, cpu_threads=args.threads)
+    cfg = dataclasses.replace(full, steps=args.steps, decay_from=1.0, min_images=1)
+    if args.threads:
+        cfg = dataclasses.replace(cfg, cpu_threads=args.threads)
     rng = np.random.default_rng(0)
     hist = [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(12)]
     targ = [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(12)]
@@ -67,7 +69,7 @@ def bench_translation(args) -> tuple[dict, Path]:
         "extrapolated_preset_cpu_minutes": round(cpu / args.steps * full.steps / 60, 1),
         "target_minutes": 15,
         "parameters": sum(p.numel() for p in tr.model.parameters()),
-        "machine": _machine(args.threads or torch.get_num_threads(), load0),
+        "machine": _machine(cfg.cpu_threads or torch.get_num_threads(), load0),
     }
     return results, RESULTS / f"pixel_{args.model}_{args.preset}.json"
 
@@ -118,7 +120,7 @@ def main() -> None:
     ap.add_argument("--model", default="cyclegan", help="cyclegan / cut / unit / munit")
     ap.add_argument("--preset", default="cpu", help="translation preset (tiny / cpu / full)")
     ap.add_argument("--steps", type=int, default=20, help="steps to time")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: the preset's cpu_threads)")
     ap.add_argument("--inerf", metavar="SCENE", help="time iNeRF on this built scene instead")
     ap.add_argument("--root", help="parent folder of scene folders (with --inerf)")
     ap.add_argument("--inerf-preset", default="cpu")

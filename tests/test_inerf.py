@@ -82,7 +82,7 @@ def test_inerf_recovers_a_small_perturbation(tiny_neural):
     start = apply_twist(truth, xi)
     err0_m = np.linalg.norm(start.centre - truth.centre)
     err0_deg = rotation_angle_deg(start.rotation, truth.rotation)
-    assert np.isclose(err0_m, 0.3) and np.isclose(err0_deg, 2.0)
+    assert np.isclose(err0_m, 0.3, atol=0.01) and np.isclose(err0_deg, 2.0)  # |V rho| ~ |rho| at 2 deg
     res = refine(renderer, target, K, start, cfg)
     err_m = np.linalg.norm(res.pose.centre - truth.centre)
     err_deg = rotation_angle_deg(res.pose.rotation, truth.rotation)

@@ -58,8 +58,10 @@ def _presets(model: str, full_blocks: int, lr: float) -> dict[str, PixelConfig]:
     return {
         "tiny": PixelConfig(name="tiny", model=model, size=32, width=8, res_blocks=1, disc_width=8, disc_layers=2,
                             style_dim=4, nce_patches=16, steps=4, batch_size=2, min_images=2, lr=lr, cpu_threads=1),
-        "cpu": PixelConfig(name="cpu", model=model, size=128, width=32, res_blocks=3, disc_width=32, disc_layers=3,
-                           steps=2000, batch_size=1, lr=lr),
+        # width 32: 2.7 CPU s per generator update on one thread (hours per run); two threads on the shared CPU
+        # were 15x slower than one (benchmark/bench_pixel.py): width 16, one thread, 1000 steps
+        "cpu": PixelConfig(name="cpu", model=model, size=128, width=16, res_blocks=3, disc_width=16, disc_layers=3,
+                           steps=1000, batch_size=1, lr=lr, cpu_threads=1),
         "full": PixelConfig(name="full", model=model, size=256, width=64, res_blocks=full_blocks, disc_width=64,
                             disc_layers=3, nce_patches=256, steps=200_000, batch_size=1, min_images=16, lr=lr,
                             device="auto"),

@@ -54,7 +54,7 @@ class _Decoder(nn.Module):
         self.adains = [m for m in self.blocks.modules() if isinstance(m, AdaIN)]
         self.mlp = nn.Sequential(nn.Linear(cfg.style_dim, 256), nn.ReLU(inplace=True), nn.Linear(256, 256),
                                  nn.ReLU(inplace=True), nn.Linear(256, 2 * ch * len(self.adains)))  # fmt: skip
-        self.up = nn.Sequential(*decoder_layers(ch, cfg.downsamplings, norm="ln"))
+        self.up = nn.Sequential(*decoder_layers(ch, cfg.downsamplings, norm="ln", mode="upsample"))
         self.ch = ch
 
     def forward(self, content, style):

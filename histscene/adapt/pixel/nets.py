@@ -39,11 +39,17 @@ def encoder_layers(width: int, downsamplings: int) -> tuple[list[nn.Module], int
     return layers, ch
 
 
-def decoder_layers(ch: int, upsamplings: int, norm: str = "in") -> list[nn.Module]:
-    """Nearest-neighbour x2 + 5 x 5 conv (halving channels) per level, then c7s1-3 and tanh."""
+def decoder_layers(ch: int, upsamplings: int, norm: str = "in", mode: str = "transpose") -> list[nn.Module]:
+    """Per level a x2 upsampling halving the channels, then c7s1-3 and tanh. ``mode`` ``transpose``: a stride-2
+    3 x 3 transposed convolution (CycleGAN's ResNet generator); ``upsample``: nearest-neighbour x2 + a 5 x 5
+    convolution (MUNIT's decoder)."""
     layers: list[nn.Module] = []
     for _ in range(upsamplings):
-        layers += [nn.Upsample(scale_factor=2, mode="nearest"), conv_block(ch, ch // 2, 5, norm=norm)]
+        if mode == "transpose":
+            layers += [nn.ConvTranspose2d(ch, ch // 2, 3, 2, padding=1, output_padding=1)]
+            layers += [nn.InstanceNorm2d(ch // 2) if norm == "in" else nn.GroupNorm(1, ch // 2), nn.ReLU(True)]
+        else:
+            layers += [nn.Upsample(scale_factor=2, mode="nearest"), conv_block(ch, ch // 2, 5, norm=norm)]
         ch //= 2
     layers += [nn.ReflectionPad2d(3), nn.Conv2d(ch, 3, 7), nn.Tanh()]
     return layers
