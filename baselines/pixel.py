@@ -165,8 +165,7 @@ def predict_pixel(
         cfg = dataclasses.replace(cfg, steps=translator_steps, name=f"{cfg.name}-{translator_steps}steps")
     tr, tsum = scene_translator(scene, model, cfg)
     image_dir = layout.dir / "adapt" / "translated" / f"{model}-{cfg.name}"
-    poses, reasons, extras, meta = _localise(scene, preset, "classical-patch" if backbone is None else backbone,
-                                             translate=tr.translate, image_dir=image_dir)  # fmt: skip
+    poses, reasons, extras, meta = _localise(scene, preset, backbone, translate=tr.translate, image_dir=image_dir)
     metadata = {
         "method": f"image translation ({model}) + IFFNeRF-style ray-query localiser" + (" + iNeRF" if inerf else ""),
         "translator": {
