@@ -49,6 +49,8 @@ class InerfConfig:
     min_mask_pixels: int = 64  # fewer masked pixels: sample the whole image instead
     box_margin: float = 1.0  # a start centre may lie this many box sizes outside the TensoRF box, no more
     seed: int = 0  # seeds the pixel draws
+    cpu_threads: int | None = 1  # torch intra-op threads while refining on the CPU (two were far slower on a
+    # loaded 2-core machine, benchmark/bench_pixel.py); None: torch's default
 
     def __post_init__(self):
         for f in ("steps", "rays_per_step", "eval_pixels", "max_side", "decay_every"):
@@ -222,9 +224,13 @@ def refine(
     flags = [p.requires_grad for p in model.parameters()]
     for p in model.parameters():
         p.requires_grad_(False)
+    threads = torch.get_num_threads()
+    if cfg.cpu_threads and torch.device(device).type == "cpu":
+        torch.set_num_threads(cfg.cpu_threads)
     try:
         return _optimise(cfg, start, loss_at, eval_idx, len(pix), rng, device, whole, (w, h))
     finally:
+        torch.set_num_threads(threads)
         for p, f in zip(model.parameters(), flags, strict=True):
             p.requires_grad_(f)
 
