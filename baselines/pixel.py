@@ -146,7 +146,7 @@ def predict_pixel(
     model: str,
     preset: str = "cpu",
     translator_preset: str = "cpu",
-    translator_steps: int | None = None,
+    translator_overrides: dict | None = None,
     backbone: str = "classical-patch",
     inerf: bool = False,
     inerf_preset: str = "cpu",
@@ -161,8 +161,11 @@ def predict_pixel(
     require_neural_scene(layout)
     scene = Scene.open(layout.name, layout.dir.parent, split=split)
     cfg = translator_config(model, translator_preset)
-    if translator_steps is not None:
-        cfg = dataclasses.replace(cfg, steps=translator_steps, name=f"{cfg.name}-{translator_steps}steps")
+    if translator_overrides:  # e.g. {"min_images": 5} on a scene smaller than the preset expects
+        from histscene.adapt.pixel.train import config_digest
+
+        cfg = dataclasses.replace(cfg, **translator_overrides)
+        cfg = dataclasses.replace(cfg, name=f"{translator_preset}-custom-{config_digest(cfg)}")
     tr, tsum = scene_translator(scene, model, cfg)
     image_dir = layout.dir / "adapt" / "translated" / f"{model}-{cfg.name}"
     poses, reasons, extras, meta = _localise(scene, preset, backbone, translate=tr.translate, image_dir=image_dir)
