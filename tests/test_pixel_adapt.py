@@ -81,3 +81,18 @@ def test_presets_shapes():
         assert cpu.size == 128 and cpu.res_blocks <= 4 and full.size == 256
     with pytest.raises(HistsceneError, match="unknown translation model"):
         get_preset("pix2pix", "cpu")
+
+
+def test_assumed_intrinsics_keep_the_contemporary_field_of_view():
+    from types import SimpleNamespace
+
+    from baselines.pixel import assumed_intrinsics
+    from histscene.data import Intrinsics
+
+    cams = [Intrinsics(model="PINHOLE", width=640, height=480, params=(f, f, 320.0, 240.0), origin="sfm")
+            for f in (400.0, 500.0, 600.0)]  # fmt: skip
+    scene = SimpleNamespace(contemporary=[SimpleNamespace(intrinsics=c) for c in cams], layout=None)
+    K, fov = assumed_intrinsics(scene, 320, 200)
+    assert np.isclose(K[0, 0], 250.0) and np.isclose(K[1, 1], 250.0)  # the median 500 px at 640 -> 250 at 320
+    assert np.allclose(K[:2, 2], [160.0, 100.0])
+    assert np.isclose(fov, np.degrees(2 * np.arctan(320 / 500)))
