@@ -40,15 +40,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="demo")
     ap.add_argument("--keep", type=Path, help="build into this root and keep it (default: a temporary folder)")
+    ap.add_argument(
+        "--rerun", nargs="+", metavar="STAGE",
+        help="with --keep ROOT of an earlier run of this script: rerun only these stages (--overwrite --only) and "
+        "keep the others' times from their markers; the results say which stages reran",
+    )  # fmt: skip
     args = ap.parse_args()
+    if args.rerun and not args.keep:
+        ap.error("--rerun needs --keep ROOT (the folder of the earlier build)")
     tmp = Path(tempfile.mkdtemp(prefix="histscene-bench-"))
     root = args.keep or tmp
     try:
         load_before = os.getloadavg()
-        wall = run_build(args.scene, root, "--overwrite")
+        wall = run_build(args.scene, root, "--overwrite", *(["--only", *args.rerun] if args.rerun else []))
         load_after = os.getloadavg()
         scene_dir = root / json.loads((root / args.scene / "stats.json").read_text())["scene"]
         stages = stage_times(scene_dir)
+        if args.rerun:  # the build's time: every stage's latest run
+            wall = sum(v["seconds"] for v in stages.values())
         audit = json.loads((scene_dir / "audit.json").read_text()) if (scene_dir / "audit.json").exists() else {}
         # the plain pipeline, on a copy of the same scene (same model), for the registration comparison
         naive_root = tmp / "naive"
@@ -57,6 +66,7 @@ def main() -> None:
         naive_audit = json.loads((naive_root / scene_dir.name / "audit.json").read_text())
         result = {
             "command": f"histscene build {args.scene} --overwrite",
+            "reran_stages": args.rerun or [],
             "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, shared 2-core VM",
             "load_average_before_after": [list(load_before), list(load_after)],
             "wall_s": round(wall, 1),

@@ -87,6 +87,12 @@ def build_demo(results: Path) -> str:
         if choice
         else ""
     )
+    rerun = b.get("reran_stages") or []
+    if rerun:
+        features += (
+            f"The {', '.join(rerun)} stages were rerun after a change to the register stage; the others' times are "
+            "those of the first build, on the same machine. "
+        )
     load = b.get("load_average_before_after")
     loaded = (
         f"The 1-minute load average was {load[0][0]:.1f} before and {load[1][0]:.1f} after on these 2 cores, so the "

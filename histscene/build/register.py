@@ -170,10 +170,26 @@ def register_learned(
     rec.num_matches = stats["verified"]
     rec.num_lifted, rec.lifted_by = stats["lifted"], stats["lifted_by"]
     points = SimpleNamespace(xyz=dict(enumerate(xyz)))
-    # learned keypoints and triangulated points: the RMSE bound of [build.register.learned]
-    rule = dataclasses.replace(cfg, acceptance=dataclasses.replace(cfg.acceptance, max_rmse_px=cfg.learned.max_rmse_px))
+    rule = learned_rule(cfg)
     return solve_pose(
         rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z, alignment=alignment
+    )
+
+
+def learned_rule(cfg: RegisterConfig) -> RegisterConfig:
+    """The acceptance rule of a learned-feature pose: the RMSE bound of [build.register.learned], and the exact tier's
+    σ bounds only. The σ calibration (uncertainty.py) was fitted on poses against the model's SIFT tracks, and its
+    inlier bootstrap cannot see the error that points triangulated from the frames' poses share (on the demo, a
+    distant view's learned pose 12 m off stated a calibrated σ of 2.5 m; docs/REGISTRATION.md)."""
+    a = cfg.acceptance
+    return dataclasses.replace(
+        cfg,
+        acceptance=dataclasses.replace(
+            a,
+            max_rmse_px=cfg.learned.max_rmse_px,
+            coarse_max_centre_std_m=a.max_centre_std_m,
+            coarse_max_rotation_std_deg=a.max_rotation_std_deg,
+        ),
     )
 
 
