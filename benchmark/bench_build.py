@@ -56,8 +56,15 @@ def main() -> None:
         load_after = os.getloadavg()
         scene_dir = root / json.loads((root / args.scene / "stats.json").read_text())["scene"]
         stages = stage_times(scene_dir)
+        reran: list[str] = []
         if args.rerun:  # the build's time: every stage's latest run
             wall = sum(v["seconds"] for v in stages.values())
+            # the stages rerun in this root since its build (a rerun stage drops the later stages' markers, so a
+            # second --rerun may be needed for them), kept in the root
+            book = root / "bench_build_reran.json"
+            earlier = json.loads(book.read_text()) if book.exists() else []
+            reran = [s for s in stages if s in set(earlier) | set(args.rerun)]
+            book.write_text(json.dumps(reran))
         audit = json.loads((scene_dir / "audit.json").read_text()) if (scene_dir / "audit.json").exists() else {}
         # the plain pipeline, on a copy of the same scene (same model), for the registration comparison
         naive_root = tmp / "naive"
@@ -66,7 +73,7 @@ def main() -> None:
         naive_audit = json.loads((naive_root / scene_dir.name / "audit.json").read_text())
         result = {
             "command": f"histscene build {args.scene} --overwrite",
-            "reran_stages": args.rerun or [],
+            "reran_stages": reran,
             "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, shared 2-core VM",
             "load_average_before_after": [list(load_before), list(load_after)],
             "wall_s": round(wall, 1),

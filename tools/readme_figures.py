@@ -95,8 +95,9 @@ def build_demo(results: Path) -> str:
         )
     load = b.get("load_average_before_after")
     loaded = (
-        f"The 1-minute load average was {load[0][0]:.1f} before and {load[1][0]:.1f} after on these 2 cores, so the "
-        "times are those of a shared machine."
+        f"The 1-minute load average was {load[0][0]:.1f} before and {load[1][0]:.1f} after "
+        + ("the last of these runs; the first build ran while other jobs shared" if rerun else "on")
+        + " these 2 cores, so the times are upper bounds."
         if load
         else "The machine's speed varies from one measurement to the next."
     )
