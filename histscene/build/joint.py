@@ -39,7 +39,7 @@ import pycolmap
 
 from histscene.build.joint_bundle import Adjusted, Observations, adjust
 from histscene.build.matching import verified_matches
-from histscene.build.pose_solve import Registration, acceptance, reprojection, tier
+from histscene.build.pose_solve import Registration, acceptance, exact_tier_only, reprojection, tier
 from histscene.build.refine import pose_std
 from histscene.config import JointConfig, RegisterConfig
 from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3
@@ -386,13 +386,7 @@ def _joint_record(c, photo, result: Adjusted, free, fixed, records, keeps, cfg, 
     }
     # the joint σ is the adjustment's raw marginal covariance, not calibrated (uncertainty.py calibrates the
     # photo-by-photo σ): a joint pose is judged against the exact tier's bounds only, never the coarse tier's
-    a = cfg.acceptance
-    exact_only = dataclasses.replace(
-        cfg,
-        acceptance=dataclasses.replace(
-            a, coarse_max_centre_std_m=a.max_centre_std_m, coarse_max_rotation_std_deg=a.max_rotation_std_deg
-        ),
-    )
+    exact_only = exact_tier_only(cfg)
     reasons = acceptance(rec, exact_only, metric=metric, ground_z=ground_z)
     rec.status = "refused" if reasons else "registered"
     rec.failure_reason = ("refused by the acceptance rule: " + "; ".join(reasons)) if reasons else None

@@ -170,6 +170,17 @@ def pose_sigma(r: Registration) -> tuple[float | None, float | None]:
     return _or(r.model_sigma_center_m, r.centre_std_m), _or(r.model_sigma_rotation_deg, r.rotation_std_deg)
 
 
+def exact_tier_only(cfg: RegisterConfig) -> RegisterConfig:
+    """``cfg`` whose coarse σ bounds are the exact tier's: the rule for poses whose σ is not calibrated."""
+    a = cfg.acceptance
+    return dataclasses.replace(
+        cfg,
+        acceptance=dataclasses.replace(
+            a, coarse_max_centre_std_m=a.max_centre_std_m, coarse_max_rotation_std_deg=a.max_rotation_std_deg
+        ),
+    )
+
+
 def tier(result: Registration, cfg: RegisterConfig, *, metric: bool) -> str:
     """``exact`` when the pose's σ (:func:`pose_sigma`) is within the exact bounds, else ``coarse``.
 

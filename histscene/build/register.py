@@ -33,7 +33,7 @@ from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
 from histscene.build.learned.choice import scene_choice
 from histscene.build.point_index import PointIndex
-from histscene.build.pose_solve import Registration, feature_scale, solve_pose
+from histscene.build.pose_solve import Registration, exact_tier_only, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
 from histscene.build.sift import feature_stream, historic_features, sift_max_side
 from histscene.build.uncertainty import read_alignment_deltas
@@ -181,15 +181,9 @@ def learned_rule(cfg: RegisterConfig) -> RegisterConfig:
     σ bounds only. The σ calibration (uncertainty.py) was fitted on poses against the model's SIFT tracks, and its
     inlier bootstrap cannot see the error that points triangulated from the frames' poses share (on the demo, a
     distant view's learned pose 12 m off stated a calibrated σ of 2.5 m; docs/REGISTRATION.md)."""
-    a = cfg.acceptance
+    rule = exact_tier_only(cfg)
     return dataclasses.replace(
-        cfg,
-        acceptance=dataclasses.replace(
-            a,
-            max_rmse_px=cfg.learned.max_rmse_px,
-            coarse_max_centre_std_m=a.max_centre_std_m,
-            coarse_max_rotation_std_deg=a.max_rotation_std_deg,
-        ),
+        rule, acceptance=dataclasses.replace(rule.acceptance, max_rmse_px=cfg.learned.max_rmse_px)
     )
 
 
