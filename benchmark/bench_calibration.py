@@ -38,7 +38,7 @@ import pandas as pd
 from histscene.build.audit import BEST_FIT_INLIER_M
 from histscene.build.ingest import read_manifest
 from histscene.build.pose_solve import Registration, acceptance, tier
-from histscene.build.register import ground_height
+from histscene.build.register import ground_height, learned_rule
 from histscene.config import get_scene_config
 from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3, rotation_angle_deg
 from histscene.io import load_model
@@ -62,11 +62,8 @@ def _nan(v) -> float:
 
 
 def _rule(cfg, rec: Registration):
-    """The acceptance rule the record was judged by (learned features: their RMSE bound)."""
-    if rec.features == "aliked-lightglue":
-        acc = dataclasses.replace(cfg.acceptance, max_rmse_px=cfg.learned.max_rmse_px)
-        return dataclasses.replace(cfg, acceptance=acc)
-    return cfg
+    """The acceptance rule the record was judged by (learned features: register.learned_rule)."""
+    return learned_rule(cfg) if rec.features == "aliked-lightglue" else cfg
 
 
 def _uninflated(terms: dict, *, alignment: bool) -> tuple[float, float]:
@@ -128,6 +125,20 @@ def _group(rows: list[dict], bound: tuple[float, float] | None) -> dict:
         out["true_error_beyond_bound"] = int(((df.err_c > bound[0]) | (df.err_r > bound[1])).sum())
         out["true_error_beyond_2x_bound"] = int(((df.err_c > 2 * bound[0]) | (df.err_r > 2 * bound[1])).sum())
     return out
+
+
+def _learned_by_spread(rows: list[dict], gate: float) -> dict:
+    """The learned-feature poses with a calibrated σ (accepted or refused), below and above the depth spread the
+    learned path's coarse tier needs (acceptance.learned_coarse_min_depth_spread): is their σ calibrated?"""
+    below = [r for r in rows if not r["depth_spread"] >= gate]
+    above = [r for r in rows if r["depth_spread"] >= gate]
+    return {
+        "what": "learned-feature poses with a calibrated σ, every status, split at the depth spread the learned "
+        "coarse tier needs; the σ the evidence judges is the published one against the ENU error",
+        "coarse_min_depth_spread": gate,
+        "below": _group(below, None),
+        "at_or_above": _group(above, None),
+    }
 
 
 def _fit(rows: list[dict], configured: dict[str, float]) -> dict:
@@ -208,6 +219,7 @@ def main(argv=None) -> int:
     historic = truth_df.index[truth_df.role == "historic"]
 
     groups: dict[str, list] = {"exact": [], "coarse": []}
+    learned: list[dict] = []  # learned-feature poses with a calibrated σ, accepted or not
     refused: dict[str, list] = {}
     candidates, counts = [], {"exact": 0, "coarse": 0, "refused": 0, "failed": 0}
     for image_id in sorted(historic):
@@ -237,6 +249,7 @@ def main(argv=None) -> int:
             "raw_r": rec.rotation_std_deg,
             "num_inliers": rec.num_inliers,
             "depth_spread": rec.depth_spread,
+            "features": rec.features,
         }
         row["u_c"], row["u_r"] = _uninflated(rec.sigma_terms or {}, alignment=True)
         row["m_c"], row["m_r"] = _uninflated(rec.sigma_terms or {}, alignment=False)
@@ -247,6 +260,8 @@ def main(argv=None) -> int:
         row["passes_all_but_sigma"] = not acceptance(unbounded, rule, metric=metric, ground_z=ground_z)
         if row["passes_all_but_sigma"] and rec.sigma_terms:
             candidates.append(row)
+        if rec.features == "aliked-lightglue" and rec.sigma_terms:
+            learned.append(row | {"status": rec.status, "reason": rec.failure_reason})
         if rec.status == "registered":
             assert rec.tier == tier(rec, rule, metric=metric), image_id
             groups[rec.tier].append(row)
@@ -288,6 +303,7 @@ def main(argv=None) -> int:
             "false_registrations_5deg_2m": sum(g.get("false_registrations_5deg_2m", 0) for g in tiers.values()),
         },
         "refused_with_pose_by_kind": {k: _group(v, None) for k, v in sorted(refused.items())},
+        "learned_by_depth_spread": _learned_by_spread(learned, cfg.acceptance.learned_coarse_min_depth_spread),
         "inflation_fit_on_candidates": _fit(
             candidates, {"centre": cfg.uncertainty.centre_inflation, "rotation": cfg.uncertainty.rotation_inflation}
         ),

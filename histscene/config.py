@@ -285,6 +285,8 @@ class AcceptanceConfig:
     coarse_max_centre_std_m: float = 3.0  # tier coarse: calibrated camera-centre σ at most, m (metric scenes)
     coarse_max_rotation_std_deg: float = 3.0  # tier coarse: calibrated rotation σ at most, degrees
     min_depth_spread: float = 0.05  # (p90 - p10) / median inlier depth, at least (below: focal ~ distance)
+    coarse_min_depth_spread: float = 0.0  # tier coarse also needs this depth spread (below: exact bounds only)
+    learned_coarse_min_depth_spread: float = 0.1  # the same for learned-feature poses (register.learned_rule)
     max_height_m: float = 120.0  # camera height above the scene's ground (ENU z), m, at most (metric scenes)
     min_height_m: float = -5.0  # camera height above the scene's ground, m, at least (metric scenes)
     max_elevation_deg: float = 60.0  # optical axis above the horizon, degrees, at most (metric scenes)
@@ -294,6 +296,8 @@ class AcceptanceConfig:
         "max_rotation_std_deg": (0.0, None, True),
         "coarse_max_centre_std_m": (0.0, None, True),
         "coarse_max_rotation_std_deg": (0.0, None, True),
+        "coarse_min_depth_spread": (0.0, None, False),
+        "learned_coarse_min_depth_spread": (0.0, None, False),
     }
 
     def __post_init__(self) -> None:

@@ -276,27 +276,37 @@ def test_the_dataset_card_and_the_review_page_show_the_tiers(tmp_path):
     assert cards["h3"]["tier"] is None and cards["h3"]["sigma_center_m"] is None
 
 
-def test_a_learned_feature_pose_is_judged_by_the_exact_tier_only():
-    """Learned poses rest on points triangulated from the frames' poses, whose shared error the calibration does
-    not see: the rule they meet has the exact tier's σ bounds as its coarse ones, and the learned RMSE bound."""
+def test_a_learned_feature_pose_is_coarse_only_where_its_inliers_span_enough_depth():
+    """Learned poses on few depths (distant views) hide a focal / distance trade-off the calibration does not see:
+    below ``acceptance.learned_coarse_min_depth_spread`` the rule they meet has the exact tier's σ bounds only;
+    above it the coarse tier holds as on the SIFT path. The learned RMSE bound replaces the SIFT one."""
+    from scipy.spatial.transform import Rotation
+
     from histscene.build.register import learned_rule
+    from histscene.build.rigs import cam_from_enu_heading
 
     cfg = RegisterConfig()
     rule = learned_rule(cfg)
     a = rule.acceptance
-    assert (a.coarse_max_centre_std_m, a.coarse_max_rotation_std_deg) == (1.0, 1.0)
-    assert a.max_rmse_px == cfg.learned.max_rmse_px and cfg.acceptance.coarse_max_centre_std_m > 1.0
-    from scipy.spatial.transform import Rotation
-
-    from histscene.build.rigs import cam_from_enu_heading
-
+    assert (a.coarse_max_centre_std_m, a.coarse_max_rotation_std_deg) == (3.0, 3.0)
+    assert a.coarse_min_depth_spread == cfg.acceptance.learned_coarse_min_depth_spread == 0.1
+    assert a.max_rmse_px == cfg.learned.max_rmse_px and cfg.acceptance.coarse_min_depth_spread == 0.0
     level = Rotation.from_matrix(cam_from_enu_heading(0.0)).as_quat(scalar_first=True).tolist()  # faces north
-    rec = Registration(
-        width=640, height=480, num_inliers=400, inlier_ratio=0.6, reproj_rmse_px=1.5, focal_px=700.0,
-        qvec_wxyz=level, tvec=[0.0, 0.0, 0.0], depth_spread=0.3,
-        model_sigma_center_m=2.5, model_sigma_rotation_deg=0.5,
-    )  # fmt: skip
-    assert tier(rec, cfg, metric=True) == "coarse"  # within the coarse bounds of the SIFT path ...
-    assert acceptance(rec, cfg, metric=True, ground_z=-1.6) == []
-    reasons = acceptance(rec, rule, metric=True, ground_z=-1.6)
-    assert len(reasons) == 1 and "camera centre uncertain (σ 2.50 m" in reasons[0]  # ... refused on the learned path
+
+    def pose(spread: float) -> Registration:
+        return Registration(
+            width=640, height=480, num_inliers=400, inlier_ratio=0.6, reproj_rmse_px=1.5, focal_px=700.0,
+            qvec_wxyz=level, tvec=[0.0, 0.0, 0.0], depth_spread=spread,
+            model_sigma_center_m=2.5, model_sigma_rotation_deg=0.5,
+        )  # fmt: skip
+
+    wide, narrow = pose(0.3), pose(0.06)  # both above the rule's weak-perspective floor (5 %)
+    for rec in (wide, narrow):  # the SIFT path: coarse, whatever the spread above the floor
+        assert acceptance(rec, cfg, metric=True, ground_z=-1.6) == [] and tier(rec, cfg, metric=True) == "coarse"
+    assert acceptance(wide, rule, metric=True, ground_z=-1.6) == [] and tier(wide, rule, metric=True) == "coarse"
+    reasons = acceptance(narrow, rule, metric=True, ground_z=-1.6)
+    assert len(reasons) == 1 and "camera centre uncertain (σ 2.50 m" in reasons[0]
+    assert "the coarse tier needs the inliers' depths to span ≥ 10 % of their distance, these span 6.0 %" in reasons[0]
+    exact = pose(0.06)
+    exact.model_sigma_center_m = 0.8
+    assert acceptance(exact, rule, metric=True, ground_z=-1.6) == [] and tier(exact, rule, metric=True) == "exact"

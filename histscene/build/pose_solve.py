@@ -144,16 +144,13 @@ def acceptance(result: Registration, cfg: RegisterConfig, *, metric: bool, groun
             f"(< {100 * rule.min_depth_spread:.0f} %), so focal length and distance cannot be told apart"
         )
     centre_sigma, rotation_sigma = pose_sigma(r)
-    if _or(rotation_sigma, 0) > rule.coarse_max_rotation_std_deg:
-        bound = rule.coarse_max_rotation_std_deg
-        reasons.append(f"rotation uncertain (σ {rotation_sigma:.2f}° > {bound}°, the coarse tier's bound)")
-    if metric and _or(centre_sigma, 0) > rule.coarse_max_centre_std_m:
+    bound_r, bound_c, which = coarse_bounds(r, cfg)
+    if _or(rotation_sigma, 0) > bound_r:
+        reasons.append(f"rotation uncertain (σ {rotation_sigma:.2f}° > {bound_r}°, {which})")
+    if metric and _or(centre_sigma, 0) > bound_c:
         d = _or(r.distance_m, np.nan)
         of = f", {100 * centre_sigma / d:.1f} % of its {d:.0f} m distance" if d > 0 else ""
-        reasons.append(
-            f"camera centre uncertain (σ {centre_sigma:.2f} m{of} > {rule.coarse_max_centre_std_m} m, "
-            "the coarse tier's bound)"
-        )
+        reasons.append(f"camera centre uncertain (σ {centre_sigma:.2f} m{of} > {bound_c} m, {which})")
     if metric:
         height = pose.centre[2] - ground_z
         if not rule.min_height_m <= height <= rule.max_height_m:
@@ -162,6 +159,27 @@ def acceptance(result: Registration, cfg: RegisterConfig, *, metric: bool, groun
         if elevation > rule.max_elevation_deg:
             reasons.append(f"looks {elevation:.0f}° above the horizon")
     return reasons
+
+
+def coarse_bounds(r: Registration, cfg: RegisterConfig) -> tuple[float, float, str]:
+    """(rotation σ bound °, centre σ bound m, which tier's bounds they are): the widest σ a pose may have.
+
+    The coarse tier's, unless the pose's inliers span less depth than ``coarse_min_depth_spread`` (the learned
+    path's rule): there the exact tier's bounds are the only ones (docs/REGISTRATION.md, "Calibrated σ and tiers").
+    """
+    rule = cfg.acceptance
+    spread = _or(r.depth_spread, np.inf)
+    if spread >= rule.coarse_min_depth_spread:
+        exact_only = (rule.coarse_max_rotation_std_deg, rule.coarse_max_centre_std_m) == (
+            rule.max_rotation_std_deg, rule.max_centre_std_m,
+        )  # fmt: skip
+        which = "the exact tier's bound, the only tier for this pose" if exact_only else "the coarse tier's bound"
+        return rule.coarse_max_rotation_std_deg, rule.coarse_max_centre_std_m, which
+    which = (
+        f"the exact tier's bound: the coarse tier needs the inliers' depths to span ≥ "
+        f"{100 * rule.coarse_min_depth_spread:.0f} % of their distance, these span {100 * spread:.1f} %"
+    )
+    return rule.max_rotation_std_deg, rule.max_centre_std_m, which
 
 
 def pose_sigma(r: Registration) -> tuple[float | None, float | None]:

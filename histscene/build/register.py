@@ -33,7 +33,7 @@ from histscene.build.align import read_alignment
 from histscene.build.ingest import read_manifest
 from histscene.build.learned.choice import scene_choice
 from histscene.build.point_index import PointIndex
-from histscene.build.pose_solve import Registration, exact_tier_only, feature_scale, solve_pose
+from histscene.build.pose_solve import Registration, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
 from histscene.build.sift import feature_stream, historic_features, sift_max_side
 from histscene.build.uncertainty import read_alignment_deltas
@@ -177,14 +177,21 @@ def register_learned(
 
 
 def learned_rule(cfg: RegisterConfig) -> RegisterConfig:
-    """The acceptance rule of a learned-feature pose: the RMSE bound of [build.register.learned], and the exact tier's
-    σ bounds only. The σ calibration (uncertainty.py) was fitted on poses against the model's SIFT tracks, and its
-    inlier bootstrap cannot see the error that points triangulated from the frames' poses share (on the demo, a
-    distant view's learned pose 12 m off stated a calibrated σ of 2.5 m; docs/REGISTRATION.md)."""
-    rule = exact_tier_only(cfg)
+    """The acceptance rule of a learned-feature pose: the RMSE bound of [build.register.learned], and the coarse tier
+    only where the inliers span at least ``acceptance.learned_coarse_min_depth_spread`` of their distance.
+
+    Below it the inlier bootstrap cannot see the focal length / distance trade-off that the points' shared error
+    drives: on the demo, distant learned views 12 m and 16 m off stated a calibrated σ of 2.7 m and 4.4 m with
+    depth spreads of 5 % and 3 %, while every learned pose spanning ≥ 49 % was within 1σ (docs/REGISTRATION.md).
+    """
+    a = cfg.acceptance
     return dataclasses.replace(
-        rule, acceptance=dataclasses.replace(rule.acceptance, max_rmse_px=cfg.learned.max_rmse_px)
-    )
+        cfg,
+        acceptance=dataclasses.replace(
+            cfg.acceptance, max_rmse_px=cfg.learned.max_rmse_px,
+            coarse_min_depth_spread=max(a.coarse_min_depth_spread, a.learned_coarse_min_depth_spread),
+        ),
+    )  # fmt: skip
 
 
 def method_description(cfg: RegisterConfig, features: str | None = None) -> str:
