@@ -3,8 +3,9 @@
     histscene baseline publish demo --out leaderboards      # on the demo: scored against its exact truth
 
 writes ``<out>/summaries/<baseline>/{summary.json, per_query.csv}`` (the evaluator's outputs, kept so the
-tables can be rebuilt with ``histscene leaderboard <out>/summaries/*/summary.json --out <out>``) and the tables
-and plots of ``histscene leaderboard`` in ``<out>``.
+tables can be rebuilt with ``histscene leaderboard <out>/summaries/*/summary.json --out <out> --paper-tables``),
+the tables and plots of ``histscene leaderboard`` in ``<out>``, and ``<out>/paper_tables.md``: every row of the
+paper's Tables 2 and 4 (its own numbers, on its own scenes) beside the matching baseline's measured figures.
 """
 
 from __future__ import annotations
@@ -48,4 +49,4 @@ def publish(
         log.info(f"publish: {name} scored against the {s['scenes'][layout.name]['truth']} truth -> {result_dir}")
         for w in s["warnings"]:
             log.warning(w)
-    return build_leaderboard(summaries, out_dir)
+    return build_leaderboard(summaries, out_dir, paper_tables=True)

@@ -49,11 +49,18 @@ def register(sub) -> None:
         "leaderboard",
         help="tables (Markdown, LaTeX, CSV, HTML) and cumulative plots from evaluator summaries",
         description="Build leaderboard files from summary.json files only: README.md, table2_mte_mae.tex, "
-        "table4_recall.tex, results.csv, index.html, plots/cumulative_<scene>.{png,svg}.",
+        "table4_recall.tex, results.csv, index.html, plots/cumulative_<scene>.{png,svg} (and paper_tables.md "
+        "with --paper-tables).",
     )
     p.add_argument("summaries", nargs="+", help="summary.json files written by histscene eval")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-plots", action="store_true", help="skip the cumulative error plots")
+    p.add_argument(
+        "--paper-tables",
+        action="store_true",
+        help="also write paper_tables.md: the paper's Tables 2 and 4 beside the summaries whose method is a "
+        "baseline name (as `histscene baseline publish` does)",
+    )
     p.set_defaults(func=_leaderboard)
 
     p = sub.add_parser(
@@ -123,7 +130,7 @@ def _print(text: str) -> None:
 def _leaderboard(args) -> int:
     from histscene.evaluation.leaderboard import build_leaderboard
 
-    res = build_leaderboard(args.summaries, args.out, plots=not args.no_plots)
+    res = build_leaderboard(args.summaries, args.out, plots=not args.no_plots, paper_tables=args.paper_tables)
     _print("\n".join(f"wrote {args.out}/{f}" for f in res["files"]))
     return 0
 

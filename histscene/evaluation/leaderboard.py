@@ -7,6 +7,8 @@ Output folder layout (stable; docs/EVALUATION.md):
     <out>/table4_recall.tex      LaTeX, paper Table 4 style: recall with \\heatcell colours (macro included)
     <out>/results.csv            one row per (method, scene incl. "pooled"), every metric
     <out>/index.html             standalone page with the same tables and the plots
+    <out>/paper_tables.md        with paper_tables=True (baseline publish): the paper's Tables 2 and 4, each row
+                                 beside its baseline's measured figures (histscene.evaluation.paper_tables)
     <out>/plots/cumulative_<scene>.png|.svg   cumulative error curves, one per method
 """
 
@@ -22,6 +24,7 @@ import pandas as pd
 
 from histscene.errors import HistsceneError
 from histscene.evaluation.evaluate import SUMMARY_FORMAT
+from histscene.evaluation.paper import PAPER_SCENES
 from histscene.evaluation.text import markdown as md_text
 from histscene.evaluation.text import terminal, tex
 from histscene.layout import atomic_path
@@ -188,8 +191,8 @@ def _unit(summaries, scene) -> str:
     return "m"
 
 
-def markdown(summaries: list[dict]) -> str:
-    """Markdown tables for leaderboards/README.md."""
+def markdown(summaries: list[dict], *, paper_tables: bool = False) -> str:
+    """Markdown tables for leaderboards/README.md; ``paper_tables``: with a section linking paper_tables.md."""
     scenes = _scenes(summaries)
     th = summaries[0]["thresholds"]
     out = [
@@ -257,6 +260,15 @@ def markdown(summaries: list[dict]) -> str:
             vals = [_recall_cell(v, j, m["queries"]) for g in GROUPS for v, j in _recalls(m, g)]
             label = sc if sc == "pooled" or _unit(summaries, sc) == "m" else f"{sc} (model units)"
             out.append(f"| {label} | {md_text(_label(s, sc))} | " + " | ".join(vals) + " |")
+    if paper_tables:
+        out += [
+            "",
+            "## The paper's Tables 2 and 4",
+            "",
+            "[paper_tables.md](paper_tables.md): every row of the paper's Table 2 (MTE in m, MAE in °) and Table 4 "
+            f"(recall in %), the paper's own numbers on its own data (its scenes {', '.join(PAPER_SCENES)}), each "
+            f"beside the matching baseline's figures measured here on {', '.join(scenes)}.",
+        ]
     out += [
         "",
         "Versions: "
@@ -476,19 +488,31 @@ def cumulative_plots(summaries: list[dict], out_dir: Path) -> list[str]:
 
 
 def build_leaderboard(
-    summary_paths: list[str | os.PathLike], out_dir: str | os.PathLike, *, plots: bool = True
+    summary_paths: list[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    *,
+    plots: bool = True,
+    paper_tables: bool = False,
 ) -> dict:
-    """Write every leaderboard file (layout in the module docstring) and return {"files": [...]}."""
+    """Write every leaderboard file (layout in the module docstring) and return {"files": [...]}.
+
+    paper_tables: also write paper_tables.md (the paper's Tables 2 and 4 beside the baselines' figures; the
+    summaries' method names are read as baseline names) and link it from README.md.
+    """
     summaries = load_summaries(summary_paths)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plot_files = cumulative_plots(summaries, out) if plots else []
     texts = {
-        "README.md": markdown(summaries),
+        "README.md": markdown(summaries, paper_tables=paper_tables),
         "table2_mte_mae.tex": latex_table2(summaries),
         "table4_recall.tex": latex_table4(summaries),
         "index.html": html_page(summaries, [p for p in plot_files if p.endswith(".svg")]),
     }
+    if paper_tables:
+        from histscene.evaluation.paper_tables import markdown as paper_markdown
+
+        texts["paper_tables.md"] = paper_markdown(summaries)
     for name, text in texts.items():
         with atomic_path(out / name) as tmp:
             tmp.write_text(text)
