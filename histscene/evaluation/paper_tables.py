@@ -157,8 +157,8 @@ def markdown(summaries: list[dict]) -> str:
         "# The paper's Tables 2 and 4 beside the measured baselines",
         "",
         "Every row of the HistReNeRF paper's Table 2 and Table 4. The **paper** numbers are the paper's, measured "
-        f"by the paper on its own data (its scenes {', '.join(paper.PAPER_SCENES)}); the **measured** numbers are those of "
-        f"the baseline that implements the row, run here on {', '.join(scenes)}. Different scenes and data: a "
+        f"by the paper on its own data (its scenes {', '.join(paper.PAPER_SCENES)}); the **measured** numbers are "
+        f"those of the baseline that implements the row, run here on {', '.join(scenes)}. Different scenes and data: a "
         "row sets the same method on two sets of scenes side by side; it does not check the paper's numbers.",
         "",
         truth_line(summaries),
