@@ -13,8 +13,9 @@ from baselines.registry import BASELINES
 from histscene.evaluation import DEFAULT_THRESHOLDS
 from histscene.evaluation import paper as P
 
-# the paper's LaTeX source (not part of the repository); the check against it is skipped where it is absent
-PAPER_TEX = Path(os.environ.get("HISTSCENE_PAPER_TEX", "/work/shared/paper/histrenerf.tex"))
+# the paper's LaTeX source (not part of the repository): HISTSCENE_PAPER_TEX=path/to/histrenerf.tex runs the
+# check of the transcription against it; without it that test is skipped
+PAPER_TEX = Path(os.environ.get("HISTSCENE_PAPER_TEX", "histrenerf.tex"))
 
 
 def test_every_row_has_three_scenes_of_mte_mae_and_thirteen_recalls():
