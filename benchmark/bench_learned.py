@@ -150,6 +150,14 @@ def pose_figures(records: list[dict]) -> dict:
     }
 
 
+def pose_quantiles(records: list[dict], key: str) -> dict | None:
+    """min / median / max of a record field over the records that have it (finite)."""
+    vals = [r[key] for r in records if r.get(key) is not None and np.isfinite(r[key])]
+    if not vals:
+        return None
+    return {"n": len(vals), "min": float(np.min(vals)), "median": float(np.median(vals)), "max": float(np.max(vals))}
+
+
 def summarise(scene_dir: Path) -> dict:
     layout = SceneLayout(scene_dir)
     recon = read_json(layout.reconstruct_report)
@@ -211,12 +219,26 @@ def summarise(scene_dir: Path) -> dict:
             "max_inliers": max((r.get("num_inliers") or 0 for r in records), default=0),
             "refusal_reasons": reasons(records),
             "seconds_per_photo_median": med(records, "seconds"),
+            "registered_by_tier": dict(Counter(r.get("tier") or "?" for r in reg)),
+            "depth_spread_registered": pose_quantiles(reg, "depth_spread"),
+            "model_sigma_center_m_registered": pose_quantiles(reg, "model_sigma_center_m"),
+            "model_sigma_rotation_deg_registered": pose_quantiles(reg, "model_sigma_rotation_deg"),
+            "sigma_center_m_registered": pose_quantiles(reg, "sigma_center_m"),
+            # the review page's overlay (validate stage) of each registered photo: the pose's check by eye
+            "registered_with_overlay": sum(
+                1
+                for p, r in zip(paths, records, strict=True)
+                if r["status"] == "registered" and any(layout.overlays_dir.glob(f"{p.stem}_*.png"))
+            ),
         },
         # each registered pose: camera centre and optical axis in the scene's frame (ENU metres when metric)
         "registered_poses": {
             path.stem: pose_summary(r) for path, r in zip(paths, records, strict=True) if r["status"] == "registered"
         },
     }
+    if layout.splits.exists():  # the test split takes the registered photos accepted in review
+        splits = read_json(layout.splits)
+        out["split"] = {"test": splits["test"], "test_tiers": splits.get("test_tiers"), "how": splits.get("how")}
     if layout.audit.exists():
         audit = read_json(layout.audit)
         h = audit["historic"]

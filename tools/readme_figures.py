@@ -145,15 +145,20 @@ rule) | {n["registered_seeing_landmark"]}/{n["see_landmark"]}, rotation median \
 
 
 def real_photographs(results: Path) -> str:
-    """montbenon-dev: the SIFT build, the learned rebuilds, a fresh learned build; the demo with both features."""
+    """montbenon-dev: the SIFT build and the default (learned) build; the demo with both features."""
     sift = _load(results, "build_local_montbenon.json")
-    fresh = _load(results, "build_local_montbenon-learned.json")
-    rot = _load(results, "registration_learned_montbenon-rotations.json")
+    fresh = _load(results, "build_local_montbenon-default.json")
+    default = _load(results, "registration_learned_montbenon-default.json")["default"]
     rot_sift = _load(results, "registration_learned_montbenon-rotations-sift.json")
     demo = _load(results, "registration_learned_demo.json")
     r, hr = sift["reconstruct"], sift["reconstruct"]["rotations_from_homographies"]
-    learned, prior = rot["homography-rotations"], rot["homography-rotations-prior1m"]
-    lr, p30 = learned["register"], learned["register"]["poses_with_30_or_more_inliers"]
+    dr, dm = default["register"], default["model"]
+    by_tier = dr["registered_by_tier"]
+    tiers = (
+        f"all in tier {next(iter(by_tier))}"
+        if len(by_tier) == 1
+        else ", ".join(f"{n} in tier {t}" for t, n in sorted(by_tier.items()))
+    )
     ds, dsl = demo["sift"]["register"], demo["sift+learned"]
     via_learned = dsl["register"]["lifted_by"]["triangulation from the frames' poses"]
     reg, n_hist = sift["register"]["registered"], sift["register"]["historic"]
@@ -161,6 +166,13 @@ def real_photographs(results: Path) -> str:
     d_reg, d_n, d_rot = dsl["register"]["registered"], dsl["register"]["historic"], dsl["audit_vs_truth"]["errors_enu"]
     none = "No archival photo registers" if reg == 0 else f"{reg} of the {n_hist} archival photos register"
     dsl_false = dsl["audit_vs_truth"]["false_registrations"]["count"]
+    test = len(default.get("split", {}).get("test") or [])
+    review = (
+        f"the automatic pre-screen of the review page rejects all {dr['registered']} against the sparse render, so "
+        "the test split waits for a person's review (`histscene review`)"
+        if test == 0
+        else f"{test} of them are in the test split after review"
+    )
     return f"""\
 Registration on real photographs (montbenon-dev, {r["images"]} Street View frames + \
 {sift["register"]["historic"]} archival photos, not distributed): see [docs/REGISTRATION.md](docs/REGISTRATION.md).
@@ -173,21 +185,20 @@ model, GPS residual median \
 {sift["alignment_enu"]["residual_horizontal_m"]["median"]:.1f} m, the full build {sift["wall_s"]:.0f} s on 2 cores
   (`build_local_montbenon.json`). {none}: the best reaches {best_sift} PnP inliers
   (`registration_learned_montbenon-rotations-sift.json`).
-- With learned features (`histscene weights`, then the default `auto` or `--features aliked-lightglue`: ALIKED + \
-LightGlue for the contemporary matches and the archival photos; `python benchmark/bench_learned.py`,
-  `registration_learned_montbenon-rotations.json`): {learned["model"]["registered"]}/{learned["model"]["images"]} \
-frames. {lr["photos_with_30_or_more_inliers"]} of the {lr["historic"]} archival photos reach ≥ 30 PnP inliers
-  (median {p30["inliers"]:.0f}), and their overlays put the model on the palace. In a rebuild from reused matches the
-  acceptance rule refuses {"every one" if lr["registered"] == 0 else f"all but {lr['registered']}"}: these distant \
-views, through real lenses (median field of view {p30["horizontal_fov_deg"]:.0f}°), leave
-  the camera's distance uncertain (centre σ median {p30["centre_std_m"]:.1f} m; \
-{p30["centre_std_at_most_1m"]} of them within 1 m). GPS priors of σ {prior["settings"]["prior_sigma_m"]:g} m
-  (`priors.sigma_m = {prior["settings"]["prior_sigma_m"]:g}`, `priors.sigma_up_m = \
-{prior["settings"]["prior_sigma_up_m"]:g}`; the default stays {learned["settings"]["prior_sigma_m"]:g} m) let \
-{prior["register"]["registered"]} pass on that rebuild, with overlays on the
-  palace. A fresh learned build took {fresh["wall_s"] / 60:.0f} min on these 2 cores (target 10;
-  `build_local_montbenon-learned.json`) and registered {fresh["register"]["registered"]}/\
-{fresh["register"]["historic"]} at the default σ, so the count depends on the build.
+- With the default features (`histscene weights`, then `histscene build`: `auto` runs ALIKED + LightGlue for the
+  contemporary matches and the archival photos): a fresh build took {fresh["wall_s"] / 60:.0f} min on these 2 cores \
+(target 10;
+  `build_local_montbenon-default.json`), {dm["registered"]}/{dm["images"]} frames in the model (byte-identical \
+copies dropped at ingest), GPS
+  residual median {fresh["alignment_enu"]["residual_horizontal_m"]["median"]:.1f} m. With the current acceptance \
+rule (`registration_learned_montbenon-default.json`,
+  `python benchmark/bench_learned.py`) {dr["registered"]}/{dr["historic"]} archival photos register, {tiers} \
+(centre σ within the model
+  median {dr["model_sigma_center_m_registered"]["median"]:.1f} m, depth spread \
+{100 * dr["depth_spread_registered"]["min"]:.0f}–{100 * dr["depth_spread_registered"]["max"]:.0f} %), \
+{dr["registered_with_overlay"]} with an overlay on the review page; \
+{dr["photos_with_30_or_more_inliers"]} reach ≥ 30 PnP
+  inliers; {dr["seconds_per_photo_median"]:.1f} s per photo (median). {review[0].upper() + review[1:]}.
 
 On the demo, `--features sift+aliked-lightglue` registers {d_reg}/{d_n} historic photos ({ds["registered"]} by SIFT \
 as without learned features, {d_reg - ds["registered"]} of the {via_learned} left to the learned features), \
