@@ -93,8 +93,17 @@ def test_learned_matching_settings_rerun_reconstruct(ran, scene_and_layout):
     scene.build.reconstruct = dataclasses.replace(scene.build.reconstruct, features="aliked-lightglue")
     _run(scene, layout, ran)
     scene.build.register = _with_learned_keypoints_doubled(scene.build.register)
-    assert _reasons(scene, layout, "reconstruct") == ["config build.register.learned changed"]
+    assert _reasons(scene, layout, "reconstruct") == ["config build.register.learned.max_keypoints changed"]
     assert _run(scene, layout, ran) == ALL[ALL.index("reconstruct") :]
+    # a setting of registering a photo (frames matched per photo) is not one of the features'
+    reg = scene.build.register
+    if "learned" in {f.name for f in dataclasses.fields(reg)}:
+        scene.build.register = dataclasses.replace(
+            reg, learned=dataclasses.replace(reg.learned, top_k=reg.learned.top_k + 1)
+        )
+        assert _reasons(scene, layout, "reconstruct") == []
+        assert _reasons(scene, layout, "register") == ["config build.register changed"]
+        _run(scene, layout, ran)
     scene.build.reconstruct = dataclasses.replace(scene.build.reconstruct, features="sift")
     _run(scene, layout, ran)
     scene.build.register = _with_learned_keypoints_doubled(scene.build.register)

@@ -59,12 +59,17 @@ STAGE_INPUTS: dict[str, dict[str, tuple]] = {
     "ingest": {"config": ("origin", "area", "historic_before_year", "sources"), "stages": (), "files": ()},
     "reconstruct": {
         "config": ("origin", "build.reconstruct"),
-        # learned matching of the contemporary frames uses the register stage's matcher settings
+        # learned matching of the contemporary frames uses the register stage's matcher settings (those of its
+        # features and their verification, not the settings of registering a photo)
         "config_if": (
             (
                 "build.reconstruct.features",
                 ("auto", "aliked-lightglue"),
-                ("build.register.features", "build.register.learned", "build.register.verify_max_error_px"),
+                (
+                    "build.register.features",
+                    "build.register.verify_max_error_px",
+                    *(f"build.register.learned.{k}" for k in ("weights_dir", "device", "max_keypoints", "max_side")),
+                ),
             ),
         ),
         "stages": ("ingest",),
