@@ -11,14 +11,16 @@ networks see them, so one configuration fits backbones whose token scales differ
 vs the unit-norm descriptor grids). Each generator predicts a correction added to its input, so the identity
 mapping (which the identity loss asks for on in-domain inputs) is the starting point.
 
-A checkpoint records the scene, the backbone (with its description, weights SHA-256 included) and the grid
-shape (H, W, C); loading it for another scene, backbone or shape is an error naming both. Training saves it
-every ``save_every`` steps and resumes from it.
+A checkpoint records the scene, the backbone (with its description, weights SHA-256 included), the grid
+shape (H, W, C), the image ids of both domains and the training seconds; loading it for another scene,
+backbone or shape is an error naming both. Training saves it every ``save_every`` steps and resumes from it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -112,6 +114,13 @@ def get_preset(name: str) -> TokenCycleGanConfig:
     return dataclasses.replace(PRESETS[name])
 
 
+def config_digest(cfg: TokenCycleGanConfig) -> str:
+    """Hash of the fields that change the trained weights (not the name, device, threads or logging)."""
+    skip = {"name", "device", "cpu_threads", "save_every", "log_every"}
+    d = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
+
+
 class AdaptCheckpointMismatch(HistsceneError):
     """A CycleGAN checkpoint made for another scene, backbone or grid shape; the message names both."""
 
@@ -201,6 +210,8 @@ class TokenCycleGan:
     backbone_description: dict = field(default_factory=dict)  # the token cache header (weights SHA-256 etc.)
     step: int = 0  # optimisation steps done
     history: list[dict] = field(default_factory=list)  # losses every log_every steps
+    image_ids: dict = field(default_factory=dict)  # {"historic": [...], "targets": [...]} it was trained on
+    train_seconds: float = 0.0  # wall seconds of optimisation, summed over resumed runs
 
     def check(self, *, scene: str | None = None, backbone: str | None = None, grid_shape=None, origin="model") -> None:
         """AdaptCheckpointMismatch when the model was made for another scene, backbone or grid shape."""
@@ -253,6 +264,8 @@ def save_checkpoint(model: TokenCycleGan, path: str | Path, optimisers: dict | N
         "token_std": torch.from_numpy(np.asarray(model.token_std, np.float32)),
         "step": model.step,
         "history": model.history,
+        "image_ids": model.image_ids,
+        "train_seconds": model.train_seconds,
         "nets": {k: getattr(model, k).state_dict() for k in ("g_hm", "g_mh", "d_m", "d_h")},
         "optimisers": {k: o.state_dict() for k, o in (optimisers or {}).items()},
     }
@@ -290,7 +303,8 @@ def load_checkpoint(
         g_hm=nets[0], g_mh=nets[1], d_m=nets[2], d_h=nets[3], config=cfg, scene=blob["scene"],
         backbone=blob["backbone"], grid_shape=shape, token_mean=blob["token_mean"].numpy(),
         token_std=blob["token_std"].numpy(), backbone_description=blob.get("backbone_description", {}),
-        step=int(blob["step"]), history=list(blob.get("history", [])),
+        step=int(blob["step"]), history=list(blob.get("history", [])), image_ids=dict(blob.get("image_ids", {})),
+        train_seconds=float(blob.get("train_seconds", 0.0)),
     )  # fmt: skip
     model.check(scene=scene, backbone=backbone, grid_shape=grid_shape, origin=str(path))
     dev = device or _device(cfg)
@@ -357,6 +371,7 @@ def train_token_cyclegan(
     config: TokenCycleGanConfig,
     checkpoint: str | Path | None = None,
     backbone_description: dict | None = None,
+    image_ids: dict | None = None,
     until: int | None = None,
 ) -> TokenCycleGan:
     """Train G_h->m / G_m->h on historic-train token grids vs selected-target token grids.
@@ -364,6 +379,7 @@ def train_token_cyclegan(
     historic: (N_h, H, W, C) float32; targets: (N_m, H, W, C) float32, the same backbone's grids.
     ``checkpoint``: written every ``config.save_every`` steps and at the end; when it already holds a run of the
     same scene, backbone, shape and config, training resumes from it (a finished one is returned as is).
+    ``image_ids`` ({"historic": [...], "targets": [...]}) is recorded in the model and its checkpoint.
     ``until``: stop after this many steps in all (a run in slices; the next call resumes from ``checkpoint``).
     ValueError when there are fewer than ``config.min_historic`` historic or ``config.min_targets`` target grids,
     or the two sets' grid shapes differ.
@@ -398,6 +414,7 @@ def train_token_cyclegan(
         model = TokenCycleGan(
             g_hm=nets[0], g_mh=nets[1], d_m=nets[2], d_h=nets[3], config=config, scene=scene, backbone=backbone,
             grid_shape=shape, token_mean=mean, token_std=std, backbone_description=backbone_description or {},
+            image_ids=image_ids or {},
         )  # fmt: skip
         states = {}
     for key in ("g_hm", "g_mh", "d_m", "d_h"):
@@ -440,7 +457,7 @@ def _loop(model: TokenCycleGan, opt: dict, config: TokenCycleGanConfig, h_all, m
 
     pools = {k: _Pool(config.pool_size, np.random.default_rng([config.seed, i])) for i, k in enumerate("mh")}
     mse, l1 = torch.nn.functional.mse_loss, torch.nn.functional.l1_loss
-    t0 = time.perf_counter()
+    t0 = last = time.perf_counter()
     while model.step < stop:
         step = model.step
         rng = np.random.default_rng([config.seed, 7, step])
@@ -468,6 +485,8 @@ def _loop(model: TokenCycleGan, opt: dict, config: TokenCycleGanConfig, h_all, m
         loss_d.backward()
         opt["d"].step()
         model.step += 1
+        now = time.perf_counter()
+        model.train_seconds, last = model.train_seconds + now - last, now
         if model.step % config.log_every == 0 or model.step == config.steps:
             losses = {"loss_g": loss_g, "gan_g": gan, "cycle_l1": cycle, "identity_l1": identity, "loss_d": loss_d}
             rec = {"step": model.step, **{k: float(v.detach()) for k, v in losses.items()}}
