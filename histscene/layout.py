@@ -259,6 +259,11 @@ class SceneLayout:
         """The localiser trained on this scene's contemporary frames with patch backbone ``backbone``."""
         return self.dir / "localiser" / f"{backbone}-{preset}.pt"
 
+    # --- domain adaptation (histscene.adapt)
+    def token_cyclegan_checkpoint(self, backbone: str, preset: str) -> Path:
+        """HistReNeRF's token CycleGAN trained on this scene's historic-train vs target token grids of ``backbone``."""
+        return self.dir / "adapt" / f"token-cyclegan-{backbone}-{preset}.pt"
+
     # --- splits, ground truth, stats, audit
     @property
     def splits(self) -> Path:
