@@ -65,7 +65,14 @@ def _save_png(path: Path, rgb: np.ndarray) -> None:
             raise HistsceneError(f"{path}: cannot write the translated image")
 
 
-def _localise(scene: Scene, preset: str, backbone: str, translate=None, image_dir: Path | None = None):
+def localise_queries(
+    scene: Scene, preset: str, backbone: str, translate=None, image_dir: Path | None = None, adapt=None
+):
+    """Every test query of ``scene`` through the scene's localiser (preset ``preset``, patch ``backbone``).
+
+    ``translate``: RGB uint8 image -> image, applied to the query before the backbone (saved under
+    ``image_dir``); ``adapt``: token grids (1, H, W, C) -> (1, H, W, C), applied after it. Returns poses, failure
+    reasons, per-query extras (``runtime_s``: everything from the query image to its pose) and metadata."""
     from histscene.features import load_embedder
     from histscene.localise import scorer, token_grids, train_scene_localiser
 
@@ -80,6 +87,8 @@ def _localise(scene: Scene, preset: str, backbone: str, translate=None, image_di
         else:
             img = translate(q.load())
             tokens = embedder.encode([img])
+        if adapt is not None:
+            tokens = adapt(tokens)
         res = sc.localise(tokens[0])
         extras[q.query_id] = {"runtime_s": time.perf_counter() - t0}
         if translate is not None and image_dir is not None:
@@ -92,6 +101,8 @@ def _localise(scene: Scene, preset: str, backbone: str, translate=None, image_di
         "localiser_preset": trained.cfg.name,
         "localiser_checkpoint": summary["checkpoint"],
         "localiser_status": summary["status"],
+        "lambda_m": trained.lambda_m,
+        "train_frames": summary["frames"],
         "ray_cache_rays": len(sc.origins),
     }
     return poses, reasons, extras, meta
@@ -168,7 +179,8 @@ def predict_pixel(
         cfg = dataclasses.replace(cfg, name=f"{translator_preset}-custom-{config_digest(cfg)}")
     tr, tsum = scene_translator(scene, model, cfg)
     image_dir = layout.dir / "adapt" / "translated" / f"{model}-{cfg.name}"
-    poses, reasons, extras, meta = _localise(scene, preset, backbone, translate=tr.translate, image_dir=image_dir)
+    poses, reasons, extras, meta = localise_queries(scene, preset, backbone, translate=tr.translate,
+                                                    image_dir=image_dir)  # fmt: skip
     metadata = {
         "method": f"image translation ({model}) + IFFNeRF-style ray-query localiser" + (" + iNeRF" if inerf else ""),
         "translator": {
