@@ -33,19 +33,22 @@ BASELINES: dict[str, str] = {
     "cut": "baselines.pixel:cut",
     "unit": "baselines.pixel:unit",
     "munit": "baselines.pixel:munit",
+    # HistReNeRF (paper Sec. 3.3): the query's tokens adapted by the embedding-space CycleGAN, then that localiser
+    "histrenerf": "baselines.histrenerf:histrenerf",
     # the same rows refined by iNeRF against the TensoRF render (histscene.localise.inerf)
     "no_adaptation+inerf": "baselines.pixel:predict_no_adaptation_inerf",
     "cyclegan+inerf": "baselines.pixel:cyclegan_inerf",
     "cut+inerf": "baselines.pixel:cut_inerf",
     "unit+inerf": "baselines.pixel:unit_inerf",
     "munit+inerf": "baselines.pixel:munit_inerf",
+    "histrenerf+inerf": "baselines.histrenerf:histrenerf_inerf",
 }
 # baselines that ARE the ground-truth pipeline (the build's registration): their predictions carry metadata
 # "ground_truth_pipeline": true, and the evaluator marks their score on that pipeline's own truth circular
 GROUND_TRUTH_PIPELINE: frozenset[str] = frozenset({"sift_pnp"})
 # run `histscene neural <scene>` before these
 PIXEL_BASELINES = ("cyclegan", "cut", "unit", "munit")  # image translation before the localiser
-NEEDS_NEURAL_SCENE = {"no_adaptation", *PIXEL_BASELINES} | {n for n in BASELINES if n.endswith("+inerf")}
+NEEDS_NEURAL_SCENE = {"no_adaptation", "histrenerf", *PIXEL_BASELINES} | {n for n in BASELINES if n.endswith("+inerf")}
 
 
 @dataclass(kw_only=True)

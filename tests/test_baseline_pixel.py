@@ -13,7 +13,7 @@ from histscene.layout import SceneLayout
 
 pytestmark = pytest.mark.slow
 
-ROWS = [*PIXEL_BASELINES, *(n for n in BASELINES if n.endswith("+inerf"))]
+ROWS = [*PIXEL_BASELINES, *(f"{n}+inerf" for n in ("no_adaptation", *PIXEL_BASELINES))]  # histrenerf: its own file
 TINY = {"preset": "tiny", "translator_preset": "tiny"}
 INERF = {"inerf_preset": "tiny", "inerf_steps": 3}
 
