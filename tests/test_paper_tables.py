@@ -40,9 +40,11 @@ def test_the_paper_thresholds_are_the_evaluator_s():
     assert DEFAULT_THRESHOLDS.translation_m == P.RECALL_TRANSLATION_M
 
 
-def test_every_paper_row_maps_to_a_registered_baseline_or_none():
+def test_every_paper_row_maps_to_a_registered_baseline():
     assert set(P.BASELINE_OF) == set(P.TABLE2_MTE_MAE) | set(P.TABLE4_RECALL_PCT)
-    assert {n for n in P.BASELINE_OF.values() if n is not None} <= set(BASELINES)
+    assert set(P.BASELINE_OF.values()) <= set(BASELINES)
+    assert P.BASELINE_OF["HistReNeRF"] == P.BASELINE_OF["Emb. CycleGAN"] == "histrenerf"
+    assert P.BASELINE_OF["HistReNeRF + iNeRF"] == "histrenerf+inerf"
     for row4, row2 in P.TABLE2_ROW_OF.items():
         assert P.BASELINE_OF[row4] == P.BASELINE_OF[row2]
     assert set(P.TABLE2_ROW_OF) == set(P.TABLE4_RECALL_PCT)
@@ -83,7 +85,7 @@ def test_the_transcription_is_the_paper_s_source_number_for_number():
 
 def test_publish_writes_the_paper_s_rows_beside_the_measured_ones(tmp_path, monkeypatch):
     """publish of two baselines on a synthetic scene (stand-in predictions): paper_tables.md pairs each paper
-    row with its baseline's figures, "not run" where none ran, "no baseline" for HistReNeRF."""
+    row with its baseline's figures, "not run" where none ran, "no baseline" for a row without one."""
     from baselines import registry
     from baselines.publish import publish
     from histscene.layout import SceneLayout
@@ -98,6 +100,7 @@ def test_publish_writes_the_paper_s_rows_beside_the_measured_ones(tmp_path, monk
         )
 
     monkeypatch.setattr(registry, "get_baseline", fake)
+    monkeypatch.setitem(P.BASELINE_OF, "Img. UNIT", None)  # a row that no registered baseline implements
     out = tmp_path / "lb"
     res = publish(SceneLayout.of("demo", tmp_path / "root"), out, names=list(moves))
     assert "paper_tables.md" in res["files"]
@@ -110,7 +113,8 @@ def test_publish_writes_the_paper_s_rows_beside_the_measured_ones(tmp_path, monk
     munit_inerf = "| 8.686 | 124.7 | 7.441 | 38.3 | 3.238 | 119.1 | 2.000 | 20.0 | 100.0 |"
     assert rows["Img. MUNIT + iNeRF"].endswith(munit_inerf)
     assert rows["Img. CUT"].endswith("| not run | not run | not run |")
-    assert rows["HistReNeRF"].endswith("| no baseline | no baseline | no baseline |")
+    assert rows["HistReNeRF"].endswith("| not run | not run | not run |")
+    assert rows["Img. UNIT"].endswith("| no baseline | no baseline | no baseline |")
     assert len(rows) == len(P.TABLE2_MTE_MAE)
     # Table 4: the paper's three scenes, then the measured row of the same method
     cyc = [line for line in md.splitlines() if "| Img. CycleGAN | cyclegan |" in line]

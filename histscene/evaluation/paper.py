@@ -97,13 +97,12 @@ TABLE2_ROW_OF: dict[str, str] = {
 }
 
 # paper row (of either table) -> the registered baseline (baselines/registry.py) that implements it; None
-# where no baseline is registered (HistReNeRF's embedding-space CycleGAN has a trainer, histscene.adapt, but
-# no baseline that localises with it)
+# would mark a row that no registered baseline implements ("no baseline" in paper_tables.md; none at present)
 BASELINE_OF: dict[str, str | None] = {
     "IFFNeRF": "no_adaptation",
     "IFFNeRF + iNeRF": "no_adaptation+inerf",
-    "HistReNeRF": None,
-    "HistReNeRF + iNeRF": None,
+    "HistReNeRF": "histrenerf",
+    "HistReNeRF + iNeRF": "histrenerf+inerf",
     "Img. CycleGAN": "cyclegan",
     "Img. CycleGAN + iNeRF": "cyclegan+inerf",
     "Img. CUT": "cut",
@@ -113,5 +112,5 @@ BASELINE_OF: dict[str, str | None] = {
     "Img. MUNIT": "munit",
     "Img. MUNIT + iNeRF": "munit+inerf",
     "No DT": "no_adaptation",
-    "Emb. CycleGAN": None,
+    "Emb. CycleGAN": "histrenerf",
 }
