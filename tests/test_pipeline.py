@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from histscene.build import pipeline
-from histscene.build.pipeline import STAGE_INPUTS, STAGES, build, plan, scene_log
+from histscene.build.pipeline import STAGE_INPUTS, STAGES, build, plan, scene_log, upstream
 from histscene.config import ConfigError, get_scene_config
 from histscene.layout import SceneLayout
 
@@ -45,6 +45,11 @@ def _run(scene, layout, calls, **kw) -> list[str]:
     calls.clear()
     build(scene, layout, stages=ALL, **kw)
     return list(calls)
+
+
+def _from(stage: str) -> list[str]:
+    """What a build runs when ``stage`` must: the stage and the stages that read its outputs, in order."""
+    return [s for s in ALL if s == stage or stage in upstream(s)]
 
 
 def _reasons(scene, layout, stage) -> list[str]:
@@ -94,7 +99,7 @@ def test_learned_matching_settings_rerun_reconstruct(ran, scene_and_layout):
     _run(scene, layout, ran)
     scene.build.register = _with_learned_keypoints_doubled(scene.build.register)
     assert _reasons(scene, layout, "reconstruct") == ["config build.register.learned.max_keypoints changed"]
-    assert _run(scene, layout, ran) == ALL[ALL.index("reconstruct") :]
+    assert _run(scene, layout, ran) == _from("reconstruct")
     # a setting of registering a photo (frames matched per photo) is not one of the features'
     reg = scene.build.register
     if "learned" in {f.name for f in dataclasses.fields(reg)}:
@@ -107,7 +112,7 @@ def test_learned_matching_settings_rerun_reconstruct(ran, scene_and_layout):
     scene.build.reconstruct = dataclasses.replace(scene.build.reconstruct, features="sift")
     _run(scene, layout, ran)
     scene.build.register = _with_learned_keypoints_doubled(scene.build.register)
-    assert _run(scene, layout, ran) == ALL[ALL.index("register") :]
+    assert _run(scene, layout, ran) == _from("register")
 
 
 def test_a_register_only_setting_leaves_reconstruct_done(ran, scene_and_layout):
@@ -116,7 +121,13 @@ def test_a_register_only_setting_leaves_reconstruct_done(ran, scene_and_layout):
     name = _register_field_reconstruct_does_not_read(scene.build.register)
     reg = scene.build.register
     scene.build.register = dataclasses.replace(reg, **{name: getattr(reg, name) + 1})
-    assert _run(scene, layout, ran) == ALL[ALL.index("register") :]
+    # the stages that read the registration rerun; the target filter (it reads only the manifests) stays done
+    assert _run(scene, layout, ran) == _from("register") == ["register", "validate", "split", "audit"]
+    assert layout.stage_marker("filter").exists()
+    # so does a rerun of the register stage alone (--only register): the filter's marker is left as it was
+    _run(scene, layout, ran, only=["register"], overwrite=True)
+    assert layout.stage_marker("filter").exists() and not layout.stage_marker("validate").exists()
+    assert _run(scene, layout, ran) == ["validate", "split", "audit"]
 
 
 def test_review_decisions_rerun_split(ran, scene_and_layout):
@@ -132,7 +143,7 @@ def test_review_decisions_rerun_split(ran, scene_and_layout):
     assert _run(scene, layout, ran) == []
 
 
-def test_a_config_change_mid_chain_reruns_that_stage_and_every_later_one(ran, scene_and_layout):
+def test_a_config_change_mid_chain_reruns_that_stage_and_every_one_reading_it(ran, scene_and_layout):
     scene, layout = scene_and_layout
     _run(scene, layout, ran)
     field = next(
@@ -140,13 +151,13 @@ def test_a_config_change_mid_chain_reruns_that_stage_and_every_later_one(ran, sc
     )
     scene.build.align = dataclasses.replace(scene.build.align, **{field: getattr(scene.build.align, field) * 2 + 1})
     steps = plan(scene, layout, stages=ALL)
-    assert [s.stage for s in steps if s.run] == ALL[ALL.index("align") :]
+    assert [s.stage for s in steps if s.run] == _from("align") and "filter" not in _from("align")
     assert steps[ALL.index("align")].reasons == ["config build.align changed"]
     assert "an earlier stage (align) runs" in steps[ALL.index("split")].reasons
-    assert _run(scene, layout, ran) == ALL[ALL.index("align") :]
-    # an interrupted stage (no marker) reruns with every later one, the earlier ones stay done
+    assert _run(scene, layout, ran) == _from("align")
+    # an interrupted stage (no marker) reruns with every one reading it, the others stay done
     layout.stage_marker("filter").unlink()
-    assert _run(scene, layout, ran) == ALL[ALL.index("filter") :]
+    assert _run(scene, layout, ran) == _from("filter") == ["filter", "split", "audit"]
 
 
 def test_dry_run_writes_nothing_and_overwrite_says_so(ran, scene_and_layout):

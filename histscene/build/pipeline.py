@@ -7,7 +7,8 @@ fingerprint is a digest of exactly those (an earlier stage's fingerprint standin
 stage finishes, a marker ``stages/<stage>.done.json`` records its fingerprint, the digest of each input, its
 wall time, peak memory and summary. A stage runs when its fingerprint differs from its marker's, when it has
 no marker (never finished, or interrupted: each stage resumes its own per-item work where it can), or when
-an earlier stage runs. :func:`plan` says which stages would run and why without running any.
+a stage whose outputs it reads runs (:func:`upstream`). :func:`plan` says which stages would run and why
+without running any.
 """
 
 from __future__ import annotations
@@ -226,16 +227,17 @@ def plan(
     """Which of the selected stages a build would run, and why; nothing is written.
 
     A stage runs when ``overwrite``, when it has no marker, when its fingerprint differs from its marker's, or
-    when an earlier stage runs (its outputs are this stage's inputs).
+    when a stage it reads (:func:`upstream`) runs.
     """
     stages = _check_stages(scene, stages, only)
     inputs = all_inputs(scene, layout)
     out: list[StagePlan] = []
-    earlier: str | None = None
+    running: list[str] = []
     for stage in stages:
         if only and stage not in only:
             continue
         reasons = ["--overwrite"] if overwrite else _stale_reasons(layout, stage, inputs[stage])
+        earlier = next((s for s in running if s in upstream(stage)), None)
         if earlier is not None and reasons != ["not run yet"]:
             reasons.append(f"an earlier stage ({earlier}) runs")
         marker = layout.stage_marker(stage)
@@ -252,9 +254,21 @@ def plan(
                 finished_at=finished,
             )
         )
-        if reasons and earlier is None:
-            earlier = stage
+        if reasons:
+            running.append(stage)
     return out
+
+
+def upstream(stage: str) -> set[str]:
+    """The stages whose outputs ``stage`` reads, directly or through another stage (STAGE_INPUTS' "stages")."""
+    seen: set[str] = set()
+    todo = list(STAGE_INPUTS[stage]["stages"])
+    while todo:
+        s = todo.pop()
+        if s not in seen:
+            seen.add(s)
+            todo.extend(STAGE_INPUTS[s]["stages"])
+    return seen
 
 
 def _check_stages(scene: SceneConfig, stages: list[str] | None, only: list[str] | None) -> list[str]:
@@ -266,9 +280,10 @@ def _check_stages(scene: SceneConfig, stages: list[str] | None, only: list[str] 
 
 
 def _invalidate_after(layout: SceneLayout, stages: list[str], index: int) -> None:
-    """A stage that reruns makes every later stage's marker stale."""
+    """A stage that reruns makes the markers of the later stages that read its outputs stale."""
     for later in stages[index + 1 :]:
-        layout.stage_marker(later).unlink(missing_ok=True)
+        if stages[index] in upstream(later):
+            layout.stage_marker(later).unlink(missing_ok=True)
 
 
 def _load_stage(stage: str):
@@ -392,7 +407,7 @@ def _run_steps(
     scene: SceneConfig, layout: SceneLayout, stages: list[str], steps: list[StagePlan], *, overwrite: bool
 ) -> list[StageResult]:
     results: list[StageResult] = []
-    reran = False
+    reran: set[str] = set()
     for step in steps:
         i = stages.index(step.stage)
         where = f"[{i + 1}/{len(stages)}] {step.stage}"
@@ -405,9 +420,9 @@ def _run_steps(
             continue
         log.info(f"{where} ... ({'; '.join(step.reasons)})")
         _invalidate_after(layout, stages, i)
-        # after an earlier stage reran, a later stage's partial outputs are stale: redo them whole
-        res = run_stage(scene, layout, step.stage, overwrite=overwrite or reran)
+        # after a stage it reads reran, a stage's partial outputs are stale: redo them whole
+        res = run_stage(scene, layout, step.stage, overwrite=overwrite or bool(reran & upstream(step.stage)))
         log.info(f"{where}: finished in {res.seconds:.1f} s")
         results.append(res)
-        reran = True  # later stages depend on this one's outputs
+        reran.add(step.stage)
     return results
