@@ -167,15 +167,19 @@ def _config_paths(data: dict, decl: dict) -> tuple[str, ...]:
     return tuple(decl["config"]) + tuple(p for paths in extra for p in paths)
 
 
-def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, dict[str, str]]]:
+def all_inputs(
+    scene: SceneConfig, layout: SceneLayout, *, running: str | None = None
+) -> dict[str, dict[str, dict[str, str]]]:
     """Per stage, the digests of everything it reads: {"config": {path: digest}, "files": {name: digest},
-    "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs)."""
+    "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs).
+    ``running``: the stage about to run, whose new marker keys its inputs as STAGE_INPUTS does now."""
     data = scene.to_dict()
     derived: dict[str, str] = {}  # computed once, for the stages that declare them
     out: dict[str, dict[str, dict[str, str]]] = {}
     for stage, decl in STAGE_INPUTS.items():  # pipeline order: an earlier stage's entry is already there
+        config = {p: _digest(_config_value(data, p)) for p in _config_paths(data, decl)}
         out[stage] = {
-            "config": {p: _digest(_config_value(data, p)) for p in _config_paths(data, decl)},
+            "config": config if stage == running else _as_marked(layout, stage, data, config),
             "files": {name: _file_digest(getattr(layout, name)) for name in decl["files"]},
             "stages": {up: _digest(out[up]) for up in decl["stages"]},
         }
@@ -184,6 +188,28 @@ def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, d
                 derived[key] = _digest(DERIVED[key](scene))
             out[stage].setdefault("derived", {})[key] = derived[key]
     return out
+
+
+def _as_marked(layout: SceneLayout, stage: str, data: dict, config: dict[str, str]) -> dict[str, str]:
+    """``config`` (path -> digest) as the stage's marker keys it, where that marker keyed a whole table whose keys
+    the stage now reads one by one (STAGE_INPUTS narrowed) and the table is unchanged since: the marker then
+    still vouches for them, and neither this stage nor the ones after it rerun for the new keying alone."""
+    path = layout.stage_marker(stage)
+    if not path.is_file():
+        return config
+    try:
+        before = (read_json(path).get("inputs") or {}).get("config")
+    except ValueError:
+        return config
+    if not isinstance(before, dict) or set(before) == set(config):
+        return config
+    tables = [k for k in before if k not in config]
+    new = [k for k in config if k not in before]
+    split = all(any(k.startswith(f"{t}.") for k in new) for t in tables)  # each old key is a table now read by key
+    covered = all(any(k.startswith(f"{t}.") for t in tables) for k in new)
+    if not (tables and new and split and covered) or any(_digest(_config_value(data, t)) != before[t] for t in tables):
+        return config
+    return {k: d for k, d in config.items() if k in before} | {t: before[t] for t in tables}
 
 
 def fingerprint(scene: SceneConfig, layout: SceneLayout, stage: str) -> str:
@@ -295,7 +321,7 @@ def run_stage(scene: SceneConfig, layout: SceneLayout, stage: str, *, overwrite:
     if stage not in STAGES:
         raise ConfigError(f"unknown build stage {stage!r}; known: {', '.join(STAGES)}")
     module = _load_stage(stage)
-    inputs = all_inputs(scene, layout)[stage]  # what it reads as it starts
+    inputs = all_inputs(scene, layout, running=stage)[stage]  # what it reads as it starts
     t0 = time.perf_counter()
     summary = module.run(scene=scene, layout=layout, overwrite=overwrite) or {}
     seconds = time.perf_counter() - t0
