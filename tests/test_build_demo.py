@@ -11,7 +11,7 @@ import pytest
 
 from baselines.registry import BASELINES, NEEDS_NEURAL_SCENE, run_baseline
 from histscene.build import register as register_stage
-from histscene.build.pipeline import STAGES, build
+from histscene.build.pipeline import STAGES, build, upstream
 from histscene.build.run import build_scene
 from histscene.config import LearnedConfig, get_scene_config
 from histscene.evaluation import evaluate
@@ -110,7 +110,9 @@ def test_interrupted_registration_resumes(tiny, tmp_path, monkeypatch):
     calls.clear()
     monkeypatch.setattr(register_stage, "register_image", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
     results = build(cfg, layout, stages=BUILD_STAGES)
-    assert [r.stage for r in results if not r.skipped] == BUILD_STAGES[BUILD_STAGES.index("register") :]
+    # the register stage and the ones reading it; the target filter (manifests only) stays done
+    later = [s for s in BUILD_STAGES if s == "register" or "register" in upstream(s)]
+    assert [r.stage for r in results if not r.skipped] == later and "filter" not in later
     assert len(calls) == 8 - 4  # only the images without a finished result were registered again
     for name, text in kept.items():
         assert (layout.registration_work / name).read_text() == text
