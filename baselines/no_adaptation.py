@@ -10,39 +10,20 @@ The rotation assumes no roll (histscene.localise.pose).
 
 from __future__ import annotations
 
-import time
-
+from baselines.pixel import localise_queries
 from baselines.registry import BaselineOutput
 from histscene.data import Scene
 from histscene.layout import SceneLayout
-from histscene.localise import scorer, token_grids, train_scene_localiser
 
 
 def predict(
     *, layout: SceneLayout, split: str = "test", preset: str = "cpu", backbone: str = "classical-patch"
 ) -> BaselineOutput:
     scene = Scene.open(layout.name, layout.dir.parent, split=split)
-    trained, summary = train_scene_localiser(scene, preset, backbone=backbone)
-    sc = scorer(scene, trained)
-    poses, reasons, extras = {}, {}, {}
-    for q in scene.test:
-        t0 = time.perf_counter()
-        tokens, _ = token_grids(scene, [q], backbone)  # from the feature cache when already encoded
-        res = sc.localise(tokens[0])
-        runtime = time.perf_counter() - t0
-        poses[q.query_id] = res.pose
-        extras[q.query_id] = {"runtime_s": runtime}
-        if res.pose is None:
-            reasons[q.query_id] = res.reason
+    poses, reasons, extras, meta = localise_queries(scene, preset, backbone)
     metadata = {
         "method": "IFFNeRF-style ray-query localiser, no adaptation",
-        "backbone": summary["backbone"],  # which patch backbone ran (embedder_used, fallback)
-        "localiser_preset": trained.cfg.name,
-        "localiser_checkpoint": summary["checkpoint"],
-        "localiser_status": summary["status"],
-        "lambda_m": trained.lambda_m,
-        "train_frames": summary["frames"],
-        "ray_cache_rays": len(sc.origins),
+        **meta,  # backbone (which patch backbone ran: embedder_used, fallback), the localiser and its ray cache
         "runtime_s": "per query: token grid (feature cache when present) + ray scoring + pose, seconds",
         "caveat": "rotation assumes no roll and the scene centred in view (histscene.localise.pose)",
     }
