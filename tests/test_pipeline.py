@@ -117,7 +117,8 @@ def test_learned_matching_settings_rerun_reconstruct(ran, scene_and_layout):
 
 def test_a_marker_keyed_by_a_whole_table_still_vouches_for_its_keys(ran, scene_and_layout, monkeypatch):
     """Markers written when reconstruct read all of [build.register.learned]: after STAGE_INPUTS narrowed to the
-    learned features' keys, nothing reruns for the new keying alone; a change of that table does rerun."""
+    learned features' keys, nothing reruns for the new keying alone. A build rewrites such markers in the new
+    keying, so a later change of a key reconstruct does not read reruns only the stages that read it."""
     scene, layout = scene_and_layout
     scene.build.reconstruct = dataclasses.replace(scene.build.reconstruct, features="aliked-lightglue")
     decl = STAGE_INPUTS["reconstruct"]
@@ -125,18 +126,23 @@ def test_a_marker_keyed_by_a_whole_table_still_vouches_for_its_keys(ran, scene_a
     whole = tuple(p for p in paths if not p.startswith("build.register.learned.")) + ("build.register.learned",)
     monkeypatch.setitem(STAGE_INPUTS, "reconstruct", {**decl, "config_if": ((cond, values, whole), *rest)})
     _run(scene, layout, ran)
-    assert "build.register.learned" in json.loads(layout.stage_marker("reconstruct").read_text())["inputs"]["config"]
+
+    def keys() -> dict:
+        return json.loads(layout.stage_marker("reconstruct").read_text())["inputs"]["config"]
+
+    assert "build.register.learned" in keys()
     monkeypatch.setitem(STAGE_INPUTS, "reconstruct", decl)  # the narrowed declaration
     assert all(not s.run for s in plan(scene, layout, stages=ALL))
+    assert "build.register.learned" in keys()  # planning writes nothing
+    assert _run(scene, layout, ran) == []  # a build migrates the markers and runs nothing
+    assert "build.register.learned" not in keys() and "build.register.learned.max_keypoints" in keys()
+    assert all(not s.run for s in plan(scene, layout, stages=ALL))
     reg = scene.build.register
-    if "learned" in {f.name for f in dataclasses.fields(reg)}:  # any change of the old table: reconstruct reruns
+    if "learned" in {f.name for f in dataclasses.fields(reg)}:
         scene.build.register = dataclasses.replace(
             reg, learned=dataclasses.replace(reg.learned, top_k=reg.learned.top_k + 1)
         )
-        assert _run(scene, layout, ran) == _from("reconstruct")
-        marker = json.loads(layout.stage_marker("reconstruct").read_text())["inputs"]["config"]
-        assert "build.register.learned" not in marker and "build.register.learned.max_keypoints" in marker
-        assert _run(scene, layout, ran) == []
+        assert _run(scene, layout, ran) == _from("register")
 
 
 def test_a_register_only_setting_leaves_reconstruct_done(ran, scene_and_layout):

@@ -190,26 +190,62 @@ def all_inputs(
     return out
 
 
-def _as_marked(layout: SceneLayout, stage: str, data: dict, config: dict[str, str]) -> dict[str, str]:
+def _marked_by_table(layout: SceneLayout, stage: str, data: dict, config: dict[str, str]) -> dict[str, str] | None:
     """``config`` (path -> digest) as the stage's marker keys it, where that marker keyed a whole table whose keys
-    the stage now reads one by one (STAGE_INPUTS narrowed) and the table is unchanged since: the marker then
-    still vouches for them, and neither this stage nor the ones after it rerun for the new keying alone."""
+    the stage now reads one by one (STAGE_INPUTS narrowed) and the table is unchanged since; else None."""
     path = layout.stage_marker(stage)
     if not path.is_file():
-        return config
+        return None
     try:
         before = (read_json(path).get("inputs") or {}).get("config")
     except ValueError:
-        return config
+        return None
     if not isinstance(before, dict) or set(before) == set(config):
-        return config
+        return None
     tables = [k for k in before if k not in config]
     new = [k for k in config if k not in before]
     split = all(any(k.startswith(f"{t}.") for k in new) for t in tables)  # each old key is a table now read by key
     covered = all(any(k.startswith(f"{t}.") for t in tables) for k in new)
     if not (tables and new and split and covered) or any(_digest(_config_value(data, t)) != before[t] for t in tables):
-        return config
+        return None
     return {k: d for k, d in config.items() if k in before} | {t: before[t] for t in tables}
+
+
+def _as_marked(layout: SceneLayout, stage: str, data: dict, config: dict[str, str]) -> dict[str, str]:
+    """``config`` as the stage's marker keys it (:func:`_marked_by_table`): such a marker still vouches for the
+    keys of its unchanged table, and neither this stage nor the ones after it rerun for the new keying alone."""
+    return _marked_by_table(layout, stage, data, config) or config
+
+
+def migrate_markers(scene: SceneConfig, layout: SceneLayout) -> list[str]:
+    """Rewrite the markers that key a whole table still vouched for (:func:`_marked_by_table`) in today's keying,
+    and the later markers' record of the fingerprints that changed with them, so that a later change of that
+    table reruns only the stages that read the changed key. Returns the stages whose marker was rewritten."""
+    data = scene.to_dict()
+    moved: dict[str, tuple[str, str]] = {}  # stage -> (old fingerprint, new fingerprint)
+    for stage, decl in STAGE_INPUTS.items():
+        path = layout.stage_marker(stage)
+        try:
+            marker = read_json(path) if path.is_file() else None
+        except ValueError:
+            marker = None
+        if not marker or not isinstance(marker.get("inputs"), dict):
+            continue
+        inputs = dict(marker["inputs"])
+        config = {p: _digest(_config_value(data, p)) for p in _config_paths(data, decl)}
+        if _marked_by_table(layout, stage, data, config) is not None:
+            inputs["config"] = config
+        inputs["stages"] = {
+            up: moved[up][1] if up in moved and fp == moved[up][0] else fp
+            for up, fp in (inputs.get("stages") or {}).items()
+        }
+        if inputs == marker["inputs"]:
+            continue
+        old = marker.get("fingerprint")
+        marker["inputs"], marker["fingerprint"] = inputs, _digest(inputs)
+        write_json(path, marker)
+        moved[stage] = (old, marker["fingerprint"])
+    return list(moved)
 
 
 def fingerprint(scene: SceneConfig, layout: SceneLayout, stage: str) -> str:
@@ -418,6 +454,7 @@ def build(
     terminal, unless debug logging is on.
     """
     stages = _check_stages(scene, stages, only)
+    migrate_markers(scene, layout)  # markers of an older keying, in today's (nothing reruns for it)
     steps = plan(scene, layout, stages=stages, overwrite=overwrite, only=only)
     check_inputs(scene, steps)
     verbose = log.isEnabledFor(logging.DEBUG)
