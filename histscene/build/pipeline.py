@@ -167,19 +167,16 @@ def _config_paths(data: dict, decl: dict) -> tuple[str, ...]:
     return tuple(decl["config"]) + tuple(p for paths in extra for p in paths)
 
 
-def all_inputs(
-    scene: SceneConfig, layout: SceneLayout, *, running: str | None = None
-) -> dict[str, dict[str, dict[str, str]]]:
+def all_inputs(scene: SceneConfig, layout: SceneLayout) -> dict[str, dict[str, dict[str, str]]]:
     """Per stage, the digests of everything it reads: {"config": {path: digest}, "files": {name: digest},
-    "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs).
-    ``running``: the stage about to run, whose new marker keys its inputs as STAGE_INPUTS does now."""
+    "stages": {earlier stage: its fingerprint}} (an earlier stage's fingerprint covers its own inputs)."""
     data = scene.to_dict()
     derived: dict[str, str] = {}  # computed once, for the stages that declare them
     out: dict[str, dict[str, dict[str, str]]] = {}
     for stage, decl in STAGE_INPUTS.items():  # pipeline order: an earlier stage's entry is already there
         config = {p: _digest(_config_value(data, p)) for p in _config_paths(data, decl)}
         out[stage] = {
-            "config": config if stage == running else _as_marked(layout, stage, data, config),
+            "config": _as_marked(_marker_config(layout, stage), data, config),
             "files": {name: _file_digest(getattr(layout, name)) for name in decl["files"]},
             "stages": {up: _digest(out[up]) for up in decl["stages"]},
         }
@@ -190,17 +187,21 @@ def all_inputs(
     return out
 
 
-def _marked_by_table(layout: SceneLayout, stage: str, data: dict, config: dict[str, str]) -> dict[str, str] | None:
-    """``config`` (path -> digest) as the stage's marker keys it, where that marker keyed a whole table whose keys
-    the stage now reads one by one (STAGE_INPUTS narrowed) and the table is unchanged since; else None."""
+def _marker_config(layout: SceneLayout, stage: str) -> dict | None:
+    """The config digests a stage's marker records (None: no readable marker)."""
     path = layout.stage_marker(stage)
-    if not path.is_file():
-        return None
     try:
-        before = (read_json(path).get("inputs") or {}).get("config")
+        before = (read_json(path).get("inputs") or {}).get("config") if path.is_file() else None
     except ValueError:
         return None
-    if not isinstance(before, dict) or set(before) == set(config):
+    return before if isinstance(before, dict) else None
+
+
+def _marked_by_table(before: dict | None, data: dict, config: dict[str, str]) -> dict[str, str] | None:
+    """``config`` (path -> digest) as a marker's config digests ``before`` key it, where that marker keyed a whole
+    table whose keys the stage now reads one by one (STAGE_INPUTS narrowed) and the table is unchanged since;
+    else None."""
+    if before is None or set(before) == set(config):
         return None
     tables = [k for k in before if k not in config]
     new = [k for k in config if k not in before]
@@ -211,10 +212,11 @@ def _marked_by_table(layout: SceneLayout, stage: str, data: dict, config: dict[s
     return {k: d for k, d in config.items() if k in before} | {t: before[t] for t in tables}
 
 
-def _as_marked(layout: SceneLayout, stage: str, data: dict, config: dict[str, str]) -> dict[str, str]:
+def _as_marked(before: dict | None, data: dict, config: dict[str, str]) -> dict[str, str]:
     """``config`` as the stage's marker keys it (:func:`_marked_by_table`): such a marker still vouches for the
-    keys of its unchanged table, and neither this stage nor the ones after it rerun for the new keying alone."""
-    return _marked_by_table(layout, stage, data, config) or config
+    keys of its unchanged table, and neither this stage nor the ones after it rerun for the new keying alone
+    (until :func:`migrate_markers`, at the start of a build, rewrites it in today's keying)."""
+    return _marked_by_table(before, data, config) or config
 
 
 def migrate_markers(scene: SceneConfig, layout: SceneLayout) -> list[str]:
@@ -233,7 +235,8 @@ def migrate_markers(scene: SceneConfig, layout: SceneLayout) -> list[str]:
             continue
         inputs = dict(marker["inputs"])
         config = {p: _digest(_config_value(data, p)) for p in _config_paths(data, decl)}
-        if _marked_by_table(layout, stage, data, config) is not None:
+        before = inputs.get("config")
+        if _marked_by_table(before if isinstance(before, dict) else None, data, config) is not None:
             inputs["config"] = config
         inputs["stages"] = {
             up: moved[up][1] if up in moved and fp == moved[up][0] else fp
@@ -357,7 +360,7 @@ def run_stage(scene: SceneConfig, layout: SceneLayout, stage: str, *, overwrite:
     if stage not in STAGES:
         raise ConfigError(f"unknown build stage {stage!r}; known: {', '.join(STAGES)}")
     module = _load_stage(stage)
-    inputs = all_inputs(scene, layout, running=stage)[stage]  # what it reads as it starts
+    inputs = all_inputs(scene, layout)[stage]  # what it reads as it starts
     t0 = time.perf_counter()
     summary = module.run(scene=scene, layout=layout, overwrite=overwrite) or {}
     seconds = time.perf_counter() - t0
