@@ -15,9 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pycolmap
 
-from histscene.build.refine import refine_pose_intrinsics
+from histscene.build.refine import pnp_unknown_focal, refine_pose_intrinsics
 from histscene.build.uncertainty import calibrated_sigma
 from histscene.config import RegisterConfig
 from histscene.geometry import Pose, Sim3
@@ -214,19 +213,10 @@ def tier(result: Registration, cfg: RegisterConfig, *, metric: bool) -> str:
 
 def pnp(pts2d: np.ndarray, pts3d: np.ndarray, w: int, h: int, cfg: RegisterConfig):
     """PnP-RANSAC with unknown focal (pp at the centre): (pose, focal px, inlier mask (K,)) or None."""
-    camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", 1.2 * max(w, h), w, h)
-    est = pycolmap.AbsolutePoseEstimationOptions()
-    est.estimate_focal_length = True
-    est.ransac.max_error = 12.0 if cfg.naive else cfg.max_error_px
-    est.ransac.random_seed = 0
-    est.ransac.max_num_trials = 10000
-    ref = pycolmap.AbsolutePoseRefinementOptions()
-    ref.refine_focal_length = True
-    out = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
-    if out is None:
-        return None
-    pose = Pose(np.asarray(out["cam_from_world"].rotation.matrix()), np.asarray(out["cam_from_world"].translation))
-    return pose, float(camera.focal_length), np.asarray(out["inlier_mask"], bool)
+    return pnp_unknown_focal(
+        pts2d, pts3d, w, h, focal_px=1.2 * max(w, h), max_error_px=12.0 if cfg.naive else cfg.max_error_px,
+        seed=0, max_trials=10000,
+    )  # fmt: skip
 
 
 def guided_rounds(

@@ -16,10 +16,40 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pycolmap
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from histscene.geometry import Pose
+
+
+def pnp_unknown_focal(
+    pts2d: np.ndarray,
+    pts3d: np.ndarray,
+    w: int,
+    h: int,
+    *,
+    focal_px: float,
+    max_error_px: float,
+    seed: int,
+    max_trials: int,
+) -> tuple[Pose, float, np.ndarray] | None:
+    """PnP-RANSAC with unknown focal length (SIMPLE_PINHOLE, principal point at the centre, starting from
+    ``focal_px``), seeded, then pycolmap's refinement: (cam_from_world, focal px, inlier mask (K,)) or None."""
+    camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", focal_px, w, h)
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.estimate_focal_length = True
+    est.ransac.max_error = max_error_px
+    est.ransac.random_seed = seed
+    est.ransac.max_num_trials = max_trials
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = True
+    out = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
+    if out is None:
+        return None
+    r = out["cam_from_world"]
+    pose = Pose(np.asarray(r.rotation.matrix()), np.asarray(r.translation))
+    return pose, float(camera.focal_length), np.asarray(out["inlier_mask"], bool)
 
 
 @dataclass(frozen=True)

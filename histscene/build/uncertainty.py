@@ -28,10 +28,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pycolmap
 from scipy.spatial.transform import Rotation
 
-from histscene.build.refine import refine_pose_intrinsics
+from histscene.build.refine import pnp_unknown_focal, refine_pose_intrinsics
 from histscene.geometry import Pose, Sim3, rotation_between, umeyama, up_from_cameras
 
 if TYPE_CHECKING:
@@ -76,23 +75,6 @@ def _rms_spread(centres: np.ndarray, rotations: np.ndarray, ref_rotation: np.nda
     return Spread(float(np.sqrt((c**2).sum(1).mean())), float(np.degrees(np.sqrt((rv**2).sum(1).mean()))))
 
 
-def _pnp_focal(pts2d: np.ndarray, pts3d: np.ndarray, focal_px: float, w: int, h: int, seed: int):
-    """PnP with unknown focal on (mostly inlier) correspondences, seeded: (pose, focal px) or None."""
-    camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", focal_px, w, h)
-    est = pycolmap.AbsolutePoseEstimationOptions()
-    est.estimate_focal_length = True
-    est.ransac.max_error = 8.0
-    est.ransac.random_seed = seed
-    est.ransac.max_num_trials = 200
-    ref = pycolmap.AbsolutePoseRefinementOptions()
-    ref.refine_focal_length = True
-    out = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
-    if out is None:
-        return None
-    r = out["cam_from_world"]
-    return Pose(np.asarray(r.rotation.matrix()), np.asarray(r.translation)), float(camera.focal_length)
-
-
 def bootstrap_spread(
     pts2d: np.ndarray,
     pts3d: np.ndarray,
@@ -119,8 +101,10 @@ def bootstrap_spread(
     centres, rotations = [], []
     for b in range(samples):
         idx = rng.integers(0, n, n)
-        found = _pnp_focal(pts2d[idx], pts3d[idx], focal_px, width, height, seed + b)
-        start, f = found if found is not None else (pose, focal_px)
+        found = pnp_unknown_focal(
+            pts2d[idx], pts3d[idx], width, height, focal_px=focal_px, max_error_px=8.0, seed=seed + b, max_trials=200
+        )
+        start, f = found[:2] if found is not None else (pose, focal_px)
         ref = refine_pose_intrinsics(pts2d[idx], pts3d[idx], start, f, width, height, pp_prior_frac=pp_prior_frac)
         if not (np.isfinite(ref.pose.translation).all() and np.isfinite(ref.pose.rotation).all()):
             continue
