@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from histscene.adapt.pixel.config import PixelConfig
-from histscene.adapt.pixel.nets import PatchGAN, ResnetGenerator, lsgan_d, lsgan_g
+from histscene.adapt.pixel.nets import PatchGAN, ResnetGenerator, lsgan_d_both, lsgan_g
 
 
 class CycleGAN(nn.Module):
@@ -37,9 +37,7 @@ class CycleGAN(nn.Module):
         return loss, {"gan": gan, "cycle": cycle, "identity": ident}
 
     def d_loss(self, h: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        fake_m, fake_h = self._fakes
-        dm, dh = lsgan_d(self.d_m, m, fake_m), lsgan_d(self.d_h, h, fake_h)
-        return dm + dh, {"d_m": dm, "d_h": dh}
+        return lsgan_d_both(self.d_m, self.d_h, h, m, self._fakes)
 
     @torch.no_grad()
     def translate(self, h: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,7 @@ from histscene.adapt.pixel.nets import (
     conv_block,
     decoder_layers,
     encoder_layers,
-    lsgan_d,
+    lsgan_d_both,
     lsgan_g,
 )
 
@@ -110,9 +110,7 @@ class MUNIT(nn.Module):
         return loss, {"gan": gan, "recon": rec, "content": content, "style": style}
 
     def d_loss(self, h: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        fake_m, fake_h = self._fakes
-        dm, dh = lsgan_d(self.d_m, m, fake_m), lsgan_d(self.d_h, h, fake_h)
-        return dm + dh, {"d_m": dm, "d_h": dh}
+        return lsgan_d_both(self.d_m, self.d_h, h, m, self._fakes)
 
     @torch.no_grad()
     def translate(self, h: torch.Tensor, style: torch.Tensor | None = None) -> torch.Tensor:

@@ -99,6 +99,16 @@ def lsgan_d(disc: nn.Module, real: torch.Tensor, fake: torch.Tensor) -> torch.Te
     return 0.5 * (((disc(real) - 1) ** 2).mean() + (disc(fake.detach()) ** 2).mean())
 
 
+def lsgan_d_both(
+    d_m: nn.Module, d_h: nn.Module, h: torch.Tensor, m: torch.Tensor, fakes: tuple[torch.Tensor, torch.Tensor]
+) -> tuple[torch.Tensor, dict]:
+    """Both domains' discriminator losses (:func:`lsgan_d`) against the generator step's (fake m, fake h):
+    their sum and each one, for the translators with a discriminator per domain (CycleGAN, UNIT, MUNIT)."""
+    fake_m, fake_h = fakes
+    dm, dh = lsgan_d(d_m, m, fake_m), lsgan_d(d_h, h, fake_h)
+    return dm + dh, {"d_m": dm, "d_h": dh}
+
+
 def lsgan_g(disc: nn.Module, fake: torch.Tensor) -> torch.Tensor:
     """Least-squares generator loss: generated -> 1."""
     return ((disc(fake) - 1) ** 2).mean()

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from histscene.adapt.pixel.config import PixelConfig
-from histscene.adapt.pixel.nets import PatchGAN, ResBlock, decoder_layers, encoder_layers, lsgan_d, lsgan_g
+from histscene.adapt.pixel.nets import PatchGAN, ResBlock, decoder_layers, encoder_layers, lsgan_d_both, lsgan_g
 
 
 class _Encoder(nn.Module):
@@ -78,9 +78,7 @@ class UNIT(nn.Module):
         return loss, {"gan": gan, "recon": rec, "kl": kl, "cycle": cyc}
 
     def d_loss(self, h: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        fake_m, fake_h = self._fakes
-        dm, dh = lsgan_d(self.d_m, m, fake_m), lsgan_d(self.d_h, h, fake_h)
-        return dm + dh, {"d_m": dm, "d_h": dh}
+        return lsgan_d_both(self.d_m, self.d_h, h, m, self._fakes)
 
     @torch.no_grad()
     def translate(self, h: torch.Tensor) -> torch.Tensor:
