@@ -107,6 +107,11 @@ def _per_photo(run_on: dict, run_off: dict) -> dict:
             e = _errors({photo: Pose.from_qt(pose["qvec_wxyz"], pose["tvec"])}, truth).iloc[0]
             row.update(joint_rot_err_deg=float(e.rot_deg), joint_centre_err_m=float(e.centre_m))
         row.update(joint_centre_std_m=j.get("centre_std_m"), joint_rotation_std_deg=j.get("rotation_std_deg"))
+        row.update(
+            joint_tier=j.get("tier"), joint_model_sigma_centre_m=j.get("model_sigma_center_m"),
+            joint_model_sigma_rotation_deg=j.get("model_sigma_rotation_deg"), joint_depth_spread=j.get("depth_spread"),
+            joint_distance_m=j.get("distance_m"),
+        )  # fmt: skip
         a = alone.loc[photo]
         row["alone_status"] = a.status
         if a.status == "registered":
@@ -116,6 +121,40 @@ def _per_photo(run_on: dict, run_off: dict) -> dict:
         row.update({k: j.get(k) for k in ("sub_model", "sub_model_photos", "cross_temporal_photo", "direct_agreeing")})
         out[photo] = row
     return out
+
+
+def _joint_calibration(per_photo: dict) -> dict:
+    """The calibrated joint σ (within the model) against the true error (ENU) of every joint pose that has one:
+    2σ coverage of centre and rotation, accepted poses by tier and all of them (refused ones too)."""
+
+    def cover(rows: list[dict]) -> dict:
+        if not rows:
+            return {"n": 0}
+        c = [r["joint_centre_err_m"] <= 2 * r["joint_model_sigma_centre_m"] for r in rows]
+        r_ = [r["joint_rot_err_deg"] <= 2 * r["joint_model_sigma_rotation_deg"] for r in rows]
+        return {
+            "n": len(rows),
+            "centre_within_2sigma_pct": 100.0 * float(np.mean(c)),
+            "rotation_within_2sigma_pct": 100.0 * float(np.mean(r_)),
+            "both_within_2sigma_pct": 100.0 * float(np.mean(np.logical_and(c, r_))),
+            "worst_centre_err_over_sigma": max(r["joint_centre_err_m"] / r["joint_model_sigma_centre_m"] for r in rows),
+            "worst_rotation_err_over_sigma": max(
+                r["joint_rot_err_deg"] / r["joint_model_sigma_rotation_deg"] for r in rows
+            ),
+        }
+
+    rows = [r for r in per_photo.values() if r.get("joint_model_sigma_centre_m") and "joint_centre_err_m" in r]
+    accepted = [r for r in rows if r["joint_status"] == "registered"]
+    return {
+        "sigma": "calibrated joint σ within the model (covariance and joint bootstrap, inflated); errors ENU",
+        "accepted_by_tier": {t: cover([r for r in accepted if r["joint_tier"] == t]) for t in ("exact", "coarse")},
+        "all_with_sigma": cover(rows),
+        "accepted_beyond_2m_or_5deg": sorted(
+            p
+            for p, r in per_photo.items()
+            if r["joint_status"] == "registered" and (r["joint_centre_err_m"] > 2.0 or r["joint_rot_err_deg"] > 5.0)
+        ),  # fmt: skip
+    }
 
 
 def _fill_better(per_photo: dict) -> dict:
@@ -246,6 +285,7 @@ def main() -> None:
             "in_demo": int(sum(1 for _, r in _truth(on["layout"])[1].items() if r == "distant")),
             "in_attached_sub_models": distant,
         },
+        "joint_sigma_calibration": _joint_calibration(per_photo),
         "combine_fill_better_from_same_run": _fill_better(per_photo),
         "sigma_joint_vs_alone_both_registered": {
             p: {

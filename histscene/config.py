@@ -258,6 +258,7 @@ class JointConfig:
     min_photo_agreeing: int = 8  # a photo's own direct matches within max_error_px of its joint pose, at least
     loss_px: float = 2.0  # Huber scale of the joint adjustment's reprojection residuals, px
     combine: str = "fill"  # fill (joint poses for photos not registered alone) | fill+better (+ where σ is smaller)
+    bootstrap_samples: int = 16  # re-adjustments on resampled cross-temporal observations (calibrated σ; < 2: raw σ)
 
     CHOICES: ClassVar[dict] = {"combine": ("fill", "fill+better")}
 

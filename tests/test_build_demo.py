@@ -302,3 +302,45 @@ def test_stage_registry_is_complete():
 
     for name, module in STAGES.items():
         assert callable(importlib.import_module(module).run), name
+
+
+def test_joint_registration_on_the_learned_features(tiny, tmp_path, published_weights):
+    """``[build.register.joint]`` with the learned features: the historic photos matched by LightGlue, their
+    cross-temporal correspondences into each photo's triangulated points; a change of the joint settings alone
+    reuses every photo's own record; no joint pose is falsely registered against the demo's exact truth."""
+    import dataclasses
+
+    from histscene.config import JointConfig
+    from histscene.geometry import Pose, rotation_angle_deg
+
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    learned = LearnedConfig(weights_dir=str(published_weights), max_keypoints=512, max_side=480, top_k=3)
+    joint = JointConfig(enabled=True, min_pair_inliers=15, mapper_init_min_inliers=30, min_cross_inliers=12)
+    cfg.build.register = dataclasses.replace(
+        cfg.build.register, features="aliked-lightglue", learned=learned, joint=joint
+    )
+    register_stage.run(scene=cfg, layout=layout, overwrite=True)
+    saved = sorted(p.name for p in layout.registration_work.glob("*.learned.npz"))
+    assert len(saved) == 8  # every photo's learned features and correspondences, kept for the joint step
+    report = json.loads(layout.registration_joint.read_text())
+    assert report["features"] == "aliked-lightglue" and report["photos_with_features"] == 8
+    assert report["matched_pairs"] <= report["candidate_pairs"]
+    stamps = {p.name: p.stat().st_mtime_ns for p in layout.registration_work.glob("*.json")}
+    # only the joint settings change: the photos' own records are reused, the joint step runs again
+    cfg.build.register = dataclasses.replace(
+        cfg.build.register, joint=dataclasses.replace(joint, combine="fill+better")
+    )
+    summary = register_stage.run(scene=cfg, layout=layout)
+    assert {p.name: p.stat().st_mtime_ns for p in layout.registration_work.glob("*.json")} == stamps
+    assert json.loads(layout.registration_joint.read_text())["combine"] == "fill+better"
+    table = pd.read_parquet(layout.registration)
+    truth = pd.read_parquet(layout.truth_cameras).set_index("image_id")
+    for row in table[table.status == "registered"].itertuples():
+        est = Pose.from_qt([row.qw, row.qx, row.qy, row.qz], [row.tx, row.ty, row.tz])
+        t = truth.loc[row.image_id]
+        true = Pose.from_qt([t.qw, t.qx, t.qy, t.qz], [t.tx, t.ty, t.tz])
+        assert rotation_angle_deg(est.rotation, true.rotation) < 5.0, row.image_id
+        assert np.linalg.norm(est.centre - true.centre) < 2.0, row.image_id
+    assert summary["jointly"] == sum(json.loads(p)["reached"] == "jointly" for p in table.provenance)

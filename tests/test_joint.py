@@ -79,6 +79,13 @@ def test_attached_submodel_recovers_similarity_and_poses(tmp_path):
         rot, centre = _errors(rec, truth[photo])
         assert rot < 0.5 and centre < 0.5, (photo, rot, centre)
         assert centre < 3 * rec.centre_std_m + 0.05  # the joint σ is not overconfident
+        # the calibrated σ: the covariance and the spread of the re-adjustments on resampled cross-temporal
+        # observations, inflated as for a photo registered alone; the rule judges it
+        boot = rec.sigma_terms["bootstrap"]
+        assert boot["centre_m"] > 0 and boot["rotation_deg"] > 0
+        k = cfg.uncertainty.centre_inflation
+        assert rec.model_sigma_center_m == pytest.approx(k * max(rec.centre_std_m, boot["centre_m"]))
+        assert centre < 2 * rec.model_sigma_center_m + 0.05
         assert abs(rec.focal_px - truth[photo][1]) / truth[photo][1] < 0.02
         assert rec.centre_std_m < 1.0 and rec.joint["cross_temporal_photo"] >= 10
         assert rec.joint["sub_model_photos"] == 5 and rec.joint["cross_temporal_sub_model"] >= 50
@@ -205,3 +212,45 @@ def test_byte_identical_duplicate_is_left_out(tmp_path):
     assert "h3" not in report["sub_models"][0]["photos"]
     combined, _ = combine(records, out, cfg.joint)
     assert combined["h3"].status == "failed" and combined["h3"].qvec_wxyz is None
+
+
+def test_joint_bootstrap_spread_follows_the_cross_temporal_noise(tmp_path):
+    """The joint bootstrap sees the noise of what ties a sub-model to the model: more noise on the cross-temporal
+    keypoints, a wider spread; without samples the σ is the raw covariance and only the exact tier can take it."""
+    import dataclasses
+
+    spreads = []
+    for noise in (0.3, 2.0):
+        keeps, records, street_xyz, truth = _scene()
+        rng = np.random.default_rng(1)
+        for keep in keeps.values():  # noise on the keypoints of the cross-temporal correspondences only
+            keep["kp"] = keep["kp"].copy()
+            keep["kp"][keep["q"][:15]] += rng.normal(0, noise, (15, 2))
+        out, report = register_jointly(
+            keeps, records, street_xyz, RegisterConfig(), metric=True, ground_z=0.0, tmp=tmp_path / f"n{noise}"
+        )
+        assert report["sub_models"][0]["attached"], report
+        spreads.append(np.median([r.sigma_terms["bootstrap"]["centre_m"] for r in out.values()]))
+    assert spreads[1] > 2 * spreads[0]
+    keeps, records, street_xyz, truth = _scene()
+    cfg = RegisterConfig()
+    cfg = dataclasses.replace(cfg, joint=dataclasses.replace(cfg.joint, bootstrap_samples=0))
+    out, _ = register_jointly(keeps, records, street_xyz, cfg, metric=True, ground_z=0.0, tmp=tmp_path / "raw")
+    for rec in out.values():
+        assert rec.model_sigma_center_m is None and "bootstrap" not in (rec.sigma_terms or {})
+        assert rec.status != "registered" or rec.tier == "exact"
+
+
+def test_the_same_scan_at_another_size_is_left_out(tmp_path):
+    """A photo that is another's scan at half the size (its keypoints scaled, the same descriptors) is found
+    among the matched pairs and left out of the sub-model; it keeps its own record, the others attach."""
+    keeps, records, street_xyz, truth = _scene(5)
+    half = {k: v.copy() for k, v in keeps["h1"].items()}
+    half["kp"] = half["kp"] * 0.5 + np.random.default_rng(4).normal(0, 0.2, half["kp"].shape)
+    keeps["h5"] = half
+    records["h5"] = Registration(width=W // 2, height=H // 2, feature_scale=1.0, num_matches=40, status="failed")
+    cfg = RegisterConfig()
+    out, report = register_jointly(keeps, records, street_xyz, cfg, metric=True, ground_z=0.0, tmp=tmp_path)
+    assert report["same_scan_left_out"] == {"h5": "h1"}
+    assert "h5" not in out and "h5" not in report["sub_models"][0]["photos"]
+    assert report["sub_models"][0]["attached"] and out["h1"].status == "registered"

@@ -300,3 +300,32 @@ def test_verified_match_falls_back_to_ransac_when_opencvs_magsac_fails(monkeypat
     monkeypatch.setattr(cv2, "findFundamentalMat", always_fails)
     raw, m = learned.verified_match(_SameIndex(), fa, fb, 4.0)
     assert raw == 50 and m.shape == (0, 2)
+
+
+def test_learned_pair_match_keeps_only_pairs_that_fit_one_geometry():
+    """Joint registration's learned pair test: a pair of views of one scene keeps its LightGlue matches that fit
+    a fundamental matrix; a pair whose matches are random keeps none."""
+    from histscene.build.learned import learned_pair_match
+    from histscene.config import JointConfig
+
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-8, 8, 300), rng.uniform(-5, 5, 300), rng.uniform(25, 40, 300)]
+    poses = [look_at_cam_from_world(np.array([x, -30.0, 1.6]), np.array([0.0, 0.0, 30.0])) for x in (-4.0, 4.0)]
+    keeps = []
+    for pose in poses:
+        uv, _ = _project(pose, pts)
+        keeps.append({"kp": uv, "desc": np.zeros((len(uv), 128), np.float32), "size": np.array([W, H])})
+
+    class _Matcher:
+        def __init__(self, m):
+            self.m = m
+
+        def match(self, a, b):
+            return self.m
+
+    cfg = RegisterConfig(joint=JointConfig(min_pair_inliers=20, min_pair_inlier_ratio=0.35))
+    same = np.c_[np.arange(300), np.arange(300)]
+    m = learned_pair_match(_Matcher(same), cfg)(keeps[0], keeps[1])
+    assert len(m) >= 280 and (m[:, 0] == m[:, 1]).all()
+    random = np.c_[np.arange(300), rng.permutation(300)]
+    assert len(learned_pair_match(_Matcher(random), cfg)(keeps[0], keeps[1])) == 0

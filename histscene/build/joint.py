@@ -3,12 +3,14 @@
 Archival photos of one building match each other far better than they match today's frames, and a set of them
 shares one geometry. With ``[build.register.joint] enabled = true``, after the photo-by-photo registration:
 
-1. **sub-models**: every pair of photos is matched (the photos' SIFT features, the register stage's pairwise
-   verification: mutual nearest neighbours, ratio test, fundamental-matrix RANSAC), the verified matches go into
+1. **sub-models**: the candidate pairs of photos are matched (the SIFT path: the photos' SIFT features, mutual
+   nearest neighbours, ratio test, fundamental-matrix RANSAC; the learned path: their ALIKED features, LightGlue,
+   fundamental-matrix RANSAC), the verified matches go into
    a temporary COLMAP database (one SIMPLE_PINHOLE camera per photo, focal length unknown) and COLMAP's
    incremental mapper reconstructs one or several sub-models in their own frame and scale;
 2. **similarity**: the cross-temporal 2-D/3-D correspondences every photo got from the per-photo matching
-   (feature -> contemporary point) whose feature is on a sub-model track give 3-D pairs (sub-model point,
+   (feature -> contemporary point: a model track on the SIFT path, a point triangulated from the frames' poses
+   on the learned path) whose feature is on a sub-model track give 3-D pairs (sub-model point,
    model point), pooled over all photos of the sub-model; a RANSAC similarity (:func:`histscene.geometry.ransac_sim3`)
    maps the sub-model into the model;
 3. **one adjustment** (:mod:`histscene.build.joint_bundle`): the photos' poses, focal lengths, principal points
@@ -19,8 +21,10 @@ shares one geometry. With ``[build.register.joint] enabled = true``, after the p
 4. **support**: a sub-model attaches only with ≥ ``min_similarity_inliers`` 3-D pairs on the similarity and ≥
    ``min_cross_inliers`` cross-temporal observations within ``max_cross_rmse_px`` after the adjustment; else it
    attaches nothing (recorded);
-5. each photo's pose, with σ from the adjustment's marginal covariance (:func:`joint_pose_std`), goes through the
-   acceptance rule (:func:`histscene.build.pose_solve.acceptance`).
+5. each photo's pose, with its calibrated σ (the adjustment's marginal covariance, :func:`joint_pose_std`, and
+   the spread of the poses re-adjusted on resampled cross-temporal observations, :func:`joint_bootstrap`,
+   combined and inflated as for a photo registered alone), goes through the acceptance rule
+   (:func:`histscene.build.pose_solve.acceptance`) and its tiers.
 
 The joint records are combined with the photo-by-photo ones by :func:`combine`. Nothing here writes a pose for a
 photo that the joint solution does not support: a refused or unattached photo keeps its own record.
@@ -36,11 +40,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
 from histscene.build.joint_bundle import Adjusted, Observations, adjust
 from histscene.build.matching import verified_matches
 from histscene.build.pose_solve import Registration, acceptance, exact_tier_only, reprojection, tier
 from histscene.build.refine import pose_std
+from histscene.build.uncertainty import Sigma, Spread, alignment_spread, rms_spread
+from histscene.build.uncertainty import combine as combine_sigma
 from histscene.config import JointConfig, RegisterConfig
 from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3
 
@@ -54,10 +61,43 @@ def joint_pose_std(
 ) -> tuple[float, float, float]:
     """(centre σ model units, rotation σ °, focal σ px) of one photo from the joint adjustment's covariance.
 
-    The raw Gauss–Newton σ (the same quantity the photo-by-photo refinement reports); the one place a
-    calibration of the joint σ would go.
+    The raw Gauss–Newton σ (the same quantity the photo-by-photo refinement reports); :func:`joint_bootstrap`
+    and :func:`histscene.build.uncertainty.combine` make the calibrated σ from it.
     """
     return pose_std(covariance, params, start_rotation)
+
+
+def joint_bootstrap(
+    poses: list[Pose], fixed: Observations, readjust, *, samples: int, seed: int
+) -> list[Spread | None]:
+    """Per photo of an adjusted sub-model (``poses``: the solution), the spread of its pose re-adjusted on
+    ``samples`` resamplings (with replacement) of the sub-model's cross-temporal observations ``fixed``, seeded;
+    None where fewer than two samples converge (or ``samples`` < 2).
+
+    The cross-temporal observations are what ties the sub-model to the model, so their resampling moves the
+    whole attachment (the similarity's share of each photo's error, which no per-photo bootstrap can see); the
+    historic tracks stay as they are (their noise is in the covariance). ``readjust(fixed)``: the same
+    adjustment with other cross-temporal observations, started at the solution; its poses.
+    """
+    n_c, n = len(poses), len(fixed.cam)
+    if samples < 2 or n < 6:
+        return [None] * n_c
+    rng = np.random.default_rng(seed)
+    centres, rotations = [], []
+    for _ in range(samples):
+        idx = rng.integers(0, n, n)
+        try:
+            again = readjust(Observations(cam=fixed.cam[idx], point=np.asarray(fixed.point)[idx], uv=fixed.uv[idx]))
+        except np.linalg.LinAlgError:
+            continue
+        c = np.stack([p.centre for p in again])
+        if np.isfinite(c).all():
+            centres.append(c)
+            rotations.append(np.stack([p.rotation for p in again]))
+    if len(centres) < 2:
+        return [None] * n_c
+    centres, rotations = np.stack(centres), np.stack(rotations)
+    return [rms_spread(centres[:, k], rotations[:, k], poses[k].rotation) for k in range(n_c)]
 
 
 def candidate_pairs(keeps: dict[str, dict], ids: list[str], per_photo: int, *, k: int = 8) -> set[tuple[str, str]]:
@@ -93,22 +133,80 @@ def candidate_pairs(keeps: dict[str, dict], ids: list[str], per_photo: int, *, k
     return pairs
 
 
-def match_historic(keeps: dict[str, dict], cfg: RegisterConfig) -> tuple[dict[tuple[str, str], np.ndarray], int]:
-    """Verified matches (K, 2) feature indices between the candidate pairs of photos (pairwise, as retrieval),
-    and the number of candidate pairs matched."""
+def sift_pair_match(cfg: RegisterConfig):
+    """The SIFT path's pairwise verification as a ``pair_match(keep_a, keep_b) -> (K, 2)`` for
+    :func:`match_historic`: mutual nearest neighbours, ratio test, fundamental-matrix RANSAC, gated by
+    ``joint.min_pair_inliers`` and ``joint.min_pair_inlier_ratio``."""
     jc = cfg.joint
-    ids = sorted(i for i, k in keeps.items() if len(k.get("kp", ())) >= jc.min_pair_inliers)
     gate = dataclasses.replace(
         cfg, min_pair_inliers=jc.min_pair_inliers, min_pair_inlier_ratio=jc.min_pair_inlier_ratio
     )
+
+    def pair_match(ka: dict, kb: dict) -> np.ndarray:
+        qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], gate)
+        return np.c_[qa, qb].astype(int)
+
+    return pair_match
+
+
+def match_historic(
+    keeps: dict[str, dict], cfg: RegisterConfig, pair_match=None
+) -> tuple[dict[tuple[str, str], np.ndarray], int]:
+    """Verified matches (K, 2) feature indices between the candidate pairs of photos (pairwise, as retrieval),
+    and the number of candidate pairs matched. ``pair_match(keep_a, keep_b)``: the verified matches of one pair,
+    empty where the pair does not count (default: :func:`sift_pair_match`)."""
+    jc = cfg.joint
+    pair_match = pair_match or sift_pair_match(cfg)
+    ids = sorted(i for i, k in keeps.items() if len(k.get("kp", ())) >= jc.min_pair_inliers)
     matches = {}
     candidates = sorted(candidate_pairs(keeps, ids, cfg.joint.pairs_per_photo)) if len(ids) >= 2 else []
-    for a, b in candidates:
-        ka, kb = keeps[a], keeps[b]
-        qa, qb, _ = verified_matches(ka["kp"], ka["desc"], kb["kp"], kb["desc"], gate)
-        if len(qa):
-            matches[(a, b)] = np.c_[qa, qb]
+    for a, b in tqdm(candidates, desc="match historic pairs", unit="pair", disable=None):
+        m = pair_match(keeps[a], keeps[b])
+        if len(m):
+            matches[(a, b)] = m
     return matches, len(candidates)
+
+
+SAME_SCAN_SHARE = 0.9  # matches that fit one 2-D similarity for two photos to count as the same scan, at least
+SAME_SCAN_TOL = 0.005  # ... within this fraction of the image diagonal
+
+
+def same_scans(
+    matches: dict[tuple[str, str], np.ndarray], keeps: dict[str, dict], sizes: dict[str, tuple[int, int]]
+) -> dict[str, str]:
+    """Photos that are the same scan at another size (or a crop of it): photo id -> the photo it repeats.
+
+    A pair is one scan when ≥ ``SAME_SCAN_SHARE`` of its verified matches fit one 2-D similarity (scale,
+    rotation, shift: OpenCV's RANSAC ``estimateAffinePartial2D``) within ``SAME_SCAN_TOL`` of the image
+    diagonal; views of a building from two places never do. Of each group of one scan the image with most pixels
+    (on a tie the first id) is kept.
+    """
+    group = {i: i for pair in matches for i in pair}  # union-find over the pairs that are one scan
+
+    def root(i: str) -> str:
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    for (a, b), m in sorted(matches.items()):
+        if len(m) < 8:
+            continue
+        ua = np.asarray(keeps[a]["kp"], np.float32)[m[:, 0]]
+        ub = np.asarray(keeps[b]["kp"], np.float32)[m[:, 1]]
+        tol = SAME_SCAN_TOL * float(np.hypot(*sizes[b]))
+        _, inl = cv2.estimateAffinePartial2D(ua, ub, method=cv2.RANSAC, ransacReprojThreshold=tol, maxIters=2000,
+                                             confidence=0.999, refineIters=10)  # fmt: skip
+        if inl is not None and inl.mean() >= SAME_SCAN_SHARE:
+            group[root(a)] = root(b)
+    members: dict[str, list[str]] = {}
+    for i in sorted(group):
+        members.setdefault(root(i), []).append(i)
+    out = {}
+    for photos in members.values():
+        # the kept scan: the most pixels, then the first id
+        kept = min(photos, key=lambda i: (-sizes[i][0] * sizes[i][1], i))
+        out.update({i: kept for i in photos if i != kept})
+    return out
 
 
 def reconstruct_submodels(
@@ -162,7 +260,8 @@ def reconstruct_submodels(
 def _photo_record(old: Registration, keep: dict, guided: bool) -> Registration:
     return Registration(
         width=old.width, height=old.height, feature_scale=old.feature_scale, num_features=len(keep["kp"]),
-        num_matches=old.num_matches, features="sift", num_correspondences=len(cross_temporal(keep, guided)[0]),
+        num_matches=old.num_matches, features=old.features or "sift",
+        num_correspondences=len(cross_temporal(keep, guided)[0]),
     )  # fmt: skip
 
 
@@ -200,12 +299,14 @@ def attach(
     *,
     metric: bool,
     ground_z: float,
+    alignment: list | None = None,
 ) -> tuple[dict[str, Registration], dict]:
     """One sub-model attached to the model: (a joint record per photo of it, the sub-model's report).
 
     ``keeps``: per photo its features ``kp`` (N, 2) px and direct correspondences ``q`` (feature) / ``pid`` (model
-    point3D id); ``street_xyz``: point3D id -> (3,) in the model's frame. A sub-model that is not supported gives no
-    records.
+    point3D id); ``street_xyz``: point3D id -> (3,) in the model's frame; ``alignment``: the align stage's
+    resampled ENU transforms (the published σ's alignment term; None: none). A sub-model that is not supported
+    gives no records.
     """
     jc = cfg.joint
     images = {im.name: im for im in sub.images.values() if im.has_pose}
@@ -255,7 +356,7 @@ def attach(
     for _round in range(ROUNDS):
         if len(active) < jc.min_model_photos:
             break
-        result, free, fixed = _adjust_round(active, poses, intr, points, track_obs, direct, records, cfg)
+        result, free, fixed, readjust = _adjust_round(active, poses, intr, points, track_obs, direct, records, cfg)
         for c, p in enumerate(active):
             poses[p], intr[p] = result.poses[c], result.intrinsics[c]
         points = result.points
@@ -288,9 +389,13 @@ def attach(
         )
         return _refusals(refused, records, keeps, jc.guided_inliers), report
     report["attached"] = True
+    t0 = time.perf_counter()
+    spreads = joint_bootstrap(result.poses, fixed, readjust, samples=jc.bootstrap_samples, seed=cfg.uncertainty.seed)
+    report["bootstrap_seconds"] = time.perf_counter() - t0
     out = _refusals(refused, records, keeps, jc.guided_inliers)
     for c, p in enumerate(active):
-        out[p] = _joint_record(c, p, result, free, fixed, records, keeps, cfg, metric=metric, ground_z=ground_z)
+        out[p] = _joint_record(c, p, result, free, fixed, records, keeps, cfg, metric=metric, ground_z=ground_z,
+                               bootstrap=spreads[c], alignment=alignment)  # fmt: skip
         out[p].joint.update(sub_model_photos=len(active), cross_temporal_sub_model=n_cross, direct_agreeing=agree[p])
     return out, report
 
@@ -302,11 +407,11 @@ def _agreeing(direct: tuple[np.ndarray, np.ndarray], pose: Pose, intr: np.ndarra
     return int((reprojection(pose, *intr, xyz, uv) <= tol).sum())
 
 
-def _adjust_round(
-    active, poses, intr, points, track_obs, direct, records, cfg
-) -> tuple[Adjusted, Observations, Observations]:
-    """One joint adjustment of the ``active`` photos; the cross-temporal observations: direct matches within
-    ``max_error_px`` of the current poses; the historic ones: sub-model observations within it."""
+def _adjust_round(active, poses, intr, points, track_obs, direct, records, cfg) -> tuple:
+    """One joint adjustment of the ``active`` photos: (result, historic observations, cross-temporal observations,
+    ``readjust(cross-temporal observations) -> poses``: the same adjustment again from the result, for the
+    bootstrap). The cross-temporal observations: direct matches within ``max_error_px`` of the current poses; the
+    historic ones: sub-model observations within it."""
     tol = cfg.max_error_px
     f_cam, f_pt, f_uv, x_cam, x_xyz, x_uv = [], [], [], [], [], []
     for c, p in enumerate(active):
@@ -335,15 +440,18 @@ def _adjust_round(
     free = Observations(cam=f_cam[sel], point=remap[f_pt[sel]], uv=f_uv[sel])
     fixed = Observations(cam=x_cam, point=x_xyz, uv=x_uv)
     sizes = np.array([[records[p].width, records[p].height] for p in active], float)
-    result = adjust(
-        [poses[p] for p in active], np.stack([intr[p] for p in active]), points[keep_pt], free, fixed,
-        pp_sigma_px=cfg.pp_prior_frac * sizes.max(1), pp_centre=sizes / 2.0, loss_px=cfg.joint.loss_px,
-    )  # fmt: skip
+    args = {"pp_sigma_px": cfg.pp_prior_frac * sizes.max(1), "pp_centre": sizes / 2.0, "loss_px": cfg.joint.loss_px}
+    result = adjust([poses[p] for p in active], np.stack([intr[p] for p in active]), points[keep_pt], free, fixed,
+                    **args)  # fmt: skip
+
+    def readjust(other: Observations) -> list[Pose]:
+        return adjust(result.poses, result.intrinsics, result.points, free, other, max_iterations=15, **args).poses
+
     moved = points.copy()
     moved[keep_pt] = result.points
     free_all = Observations(cam=free.cam, point=keep_pt[free.point], uv=free.uv)
     result = Adjusted(**{**result.__dict__, "points": moved})
-    return result, free_all, fixed
+    return result, free_all, fixed, readjust
 
 
 def _refusals(refused: dict[str, str], records, keeps, guided: bool) -> dict[str, Registration]:
@@ -356,8 +464,15 @@ def _refusals(refused: dict[str, str], records, keeps, guided: bool) -> dict[str
     return out
 
 
-def _joint_record(c, photo, result: Adjusted, free, fixed, records, keeps, cfg, *, metric, ground_z) -> Registration:
-    """The record of one photo of an attached sub-model: pose, intrinsics, σ and counts, then the acceptance rule."""
+def _joint_record(
+    c, photo, result: Adjusted, free, fixed, records, keeps, cfg, *, metric, ground_z, bootstrap, alignment
+) -> Registration:
+    """The record of one photo of an attached sub-model: pose, intrinsics, σ and counts, then the acceptance rule.
+
+    The calibrated σ as for a photo registered alone (:mod:`histscene.build.uncertainty`): inflation ×
+    max(covariance, ``bootstrap``) within the model, with the alignment's spread added for the published pose.
+    Without a bootstrap (``joint.bootstrap_samples`` < 2, or too few samples converged) the σ is the raw
+    covariance, judged against the exact tier's bounds only."""
     rec = _photo_record(records[photo], keeps[photo], cfg.joint.guided_inliers)
     pose, (f, cx, cy) = result.poses[c], result.intrinsics[c]
     tol = cfg.max_error_px
@@ -376,6 +491,17 @@ def _joint_record(c, photo, result: Adjusted, free, fixed, records, keeps, cfg, 
     rec.inlier_ratio = len(errs) / max(n_direct + int(fm.sum()), 1)
     rec.reproj_rmse_px = float(np.sqrt(np.mean(errs**2))) if len(errs) else float("nan")
     rec.centre_std_m, rec.rotation_std_deg, rec.focal_std_px = centre_std, rot_std, focal_std
+    if bootstrap is not None:
+        cov = Spread(float(centre_std), float(rot_std))
+        align = alignment_spread(pose, alignment or []) if cfg.uncertainty.alignment and metric else None
+        ucfg = cfg.uncertainty
+        sigma = Sigma(
+            *combine_sigma(cov, bootstrap, align, ucfg), *combine_sigma(cov, bootstrap, None, ucfg),
+            covariance=cov, bootstrap=bootstrap, alignment=align,
+        )  # fmt: skip
+        rec.sigma_center_m, rec.sigma_rotation_deg = sigma.centre_m, sigma.rotation_deg
+        rec.model_sigma_center_m, rec.model_sigma_rotation_deg = sigma.model_centre_m, sigma.model_rotation_deg
+        rec.sigma_terms = sigma.to_json() | {"bootstrap_of": "joint adjustment, cross-temporal observations resampled"}
     rec.depth_spread = (
         float(np.subtract(*np.percentile(depth, [90, 10])) / np.median(depth)) if len(depth) >= 6 else 0.0
     )
@@ -384,13 +510,12 @@ def _joint_record(c, photo, result: Adjusted, free, fixed, records, keeps, cfg, 
         "cross_temporal_photo": int(x_ok.sum()),
         "historic_observations": int(f_ok.sum()),
     }
-    # the joint σ is the adjustment's raw marginal covariance, not calibrated (uncertainty.py calibrates the
-    # photo-by-photo σ): a joint pose is judged against the exact tier's bounds only, never the coarse tier's
-    exact_only = exact_tier_only(cfg)
-    reasons = acceptance(rec, exact_only, metric=metric, ground_z=ground_z)
+    # a raw covariance (no bootstrap) is not calibrated: judged against the exact tier's bounds only
+    rule = cfg if bootstrap is not None else exact_tier_only(cfg)
+    reasons = acceptance(rec, rule, metric=metric, ground_z=ground_z)
     rec.status = "refused" if reasons else "registered"
     rec.failure_reason = ("refused by the acceptance rule: " + "; ".join(reasons)) if reasons else None
-    rec.tier = None if reasons else tier(rec, exact_only, metric=metric)
+    rec.tier = None if reasons else tier(rec, rule, metric=metric)
     rec.joint["status"] = rec.status
     return rec
 
@@ -405,22 +530,30 @@ def register_jointly(
     ground_z: float,
     tmp: Path,
     duplicates: dict[str, str] | None = None,
+    pair_match=None,
+    alignment: list | None = None,
 ) -> tuple[dict[str, Registration], dict]:
     """Sub-models of the historic photos, each attached to the model: (joint records by photo id, report).
 
     ``keeps`` / ``records``: the photo-by-photo features, direct correspondences and records; only photos with
     both take part. ``duplicates``: photo id -> the byte-identical photo it duplicates; a duplicate is left out
-    (it would add the same observations twice) and keeps its own record. The report says what was matched,
+    (it would add the same observations twice) and keeps its own record; so does a photo that is the same scan
+    as another at another size (:func:`same_scans`, found among the matched pairs). ``pair_match``: how two photos are
+    matched (:func:`match_historic`; default SIFT). The report says what was matched,
     reconstructed and attached, and why not.
     """
     t0 = time.perf_counter()
     duplicates = {d: p for d, p in (duplicates or {}).items() if d in keeps}
     keeps = {i: k for i, k in keeps.items() if i in records and len(k.get("kp", ())) and i not in duplicates}
-    matches, n_candidates = match_historic(keeps, cfg)
+    matches, n_candidates = match_historic(keeps, cfg, pair_match)
+    cv2.setRNGSeed(0)  # RANSAC of the same-scan test: the same answer on every run
+    repeats = same_scans(matches, keeps, {i: (records[i].width, records[i].height) for i in keeps})
+    matches = {pair: m for pair, m in matches.items() if not set(pair) & set(repeats)}
     matched = sorted({i for pair in matches for i in pair})
     report: dict = {
         "photos_with_features": len(keeps),
         "duplicates_left_out": duplicates,
+        "same_scan_left_out": repeats,
         "candidate_pairs": n_candidates,
         "matched_pairs": len(matches),
         "photos_matched": len(matched),
@@ -440,7 +573,9 @@ def register_jointly(
         report["reason"] = f"the mapper made no sub-model of ≥ {cfg.joint.min_model_photos} photos"
     out: dict[str, Registration] = {}
     for k, sub in enumerate(models):
-        recs, sub_report = attach(sub, keeps, records, street_xyz, cfg, metric=metric, ground_z=ground_z)
+        recs, sub_report = attach(
+            sub, keeps, records, street_xyz, cfg, metric=metric, ground_z=ground_z, alignment=alignment
+        )
         for rec in recs.values():
             rec.joint["sub_model"] = k
         out.update({p: r for p, r in recs.items() if p not in out})
@@ -473,8 +608,11 @@ def combine(
             and (alone.rotation_std_deg is None or j.rotation_std_deg < alone.rotation_std_deg)
         )
         attempt = dict(j.joint or {}) | {
-            "status": j.status, "failure_reason": j.failure_reason, "centre_std_m": j.centre_std_m,
-            "rotation_std_deg": j.rotation_std_deg, "qvec_wxyz": j.qvec_wxyz, "tvec": j.tvec,
+            "status": j.status, "failure_reason": j.failure_reason, "tier": j.tier, "centre_std_m": j.centre_std_m,
+            "rotation_std_deg": j.rotation_std_deg, "model_sigma_center_m": j.model_sigma_center_m,
+            "model_sigma_rotation_deg": j.model_sigma_rotation_deg, "sigma_center_m": j.sigma_center_m,
+            "sigma_rotation_deg": j.sigma_rotation_deg, "depth_spread": j.depth_spread, "distance_m": j.distance_m,
+            "qvec_wxyz": j.qvec_wxyz, "tvec": j.tvec,
         }  # fmt: skip
         if j.status == "registered" and (alone.status != "registered" or better):
             j.alone_attempt = {

@@ -37,7 +37,7 @@ from histscene.build.pose_solve import Registration, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
 from histscene.build.sift import feature_stream, historic_features, sift_max_side
 from histscene.build.uncertainty import read_alignment_deltas
-from histscene.config import RegisterConfig, SceneConfig
+from histscene.config import JointConfig, RegisterConfig, SceneConfig
 from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout, read_json, write_json, write_parquet
 
@@ -149,9 +149,22 @@ FEATURES = ("sift", "aliked-lightglue", "sift+aliked-lightglue")
 
 
 def register_learned(
-    path, frames, matcher, cfg: RegisterConfig, *, metric: bool, ground_z: float, alignment: list | None = None
+    path,
+    frames,
+    matcher,
+    cfg: RegisterConfig,
+    *,
+    metric: bool,
+    ground_z: float,
+    alignment: list | None = None,
+    keep: dict | None = None,
 ) -> Registration:
-    """Register one historic photo with learned features (histscene.build.learned); the record as for SIFT."""
+    """Register one historic photo with learned features (histscene.build.learned); the record as for SIFT.
+
+    ``keep``: filled with what joint registration needs of the photo: its ALIKED features (``kp``, ``desc``,
+    ``size``), its triangulated points ``xyz`` and its correspondences into them (``q``/``pid``,
+    ``inlier_q``/``inlier_pid``: indices into ``xyz``).
+    """
     from histscene.build.learned import correspondences
 
     t0 = time.perf_counter()
@@ -166,14 +179,17 @@ def register_learned(
         rec.failure_reason = "no ALIKED keypoints (blank or featureless image)"
         return rec
     q, xyz, stats = correspondences(query, frames, matcher, cfg)
+    if keep is not None:
+        keep.update(kp=query.kp, desc=query.desc, size=np.array(query.size), xyz=xyz)
     rec.retrieved_frames, rec.verified_frames = stats["retrieved_frames"], stats["verified_frames"]
     rec.num_matches = stats["verified"]
     rec.num_lifted, rec.lifted_by = stats["lifted"], stats["lifted_by"]
     points = SimpleNamespace(xyz=dict(enumerate(xyz)))
     rule = learned_rule(cfg)
     return solve_pose(
-        rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z, alignment=alignment
-    )
+        rec, query.kp, q, np.arange(len(q)), points, rule, metric=metric, ground_z=ground_z, alignment=alignment,
+        keep=keep,
+    )  # fmt: skip
 
 
 def learned_rule(cfg: RegisterConfig) -> RegisterConfig:
@@ -237,15 +253,33 @@ class _Context:
     frames: object | None = None  # histscene.build.learned.ContemporaryFrames
 
 
+def learned_keep_path(layout: SceneLayout, image_id: str) -> Path:
+    """Where a photo's learned features and correspondences are saved for joint registration."""
+    return layout.registration_work / f"{image_id}.learned.npz"
+
+
+def _joint_learned(ctx: _Context) -> bool:
+    """Joint registration runs on the learned features (wherever the register stage uses them)."""
+    return ctx.cfg.joint.enabled and ctx.learned and not ctx.cfg.naive
+
+
 def _resume(ctx: _Context, manifest: pd.DataFrame, overwrite: bool) -> tuple[dict[str, Registration], list]:
-    """The records still valid from an earlier run (same settings), and the manifest rows still to register."""
+    """The records still valid from an earlier run (same settings), and the manifest rows still to register.
+
+    A learned-feature record without its saved features is registered again when joint registration needs them.
+    """
     records, pending = {}, []
     for row in manifest.itertuples():
         out = ctx.layout.registration_work / f"{row.image_id}.json"
         if out.exists() and not overwrite:
             try:
                 prev = read_json(out)
-                if prev.get("settings") == ctx.settings:
+                lacks_keep = (
+                    _joint_learned(ctx)
+                    and prev.get("features") == "aliked-lightglue"
+                    and load_keep(learned_keep_path(ctx.layout, row.image_id)) is None
+                )
+                if prev.get("settings") == ctx.settings and not lacks_keep:
                     records[row.image_id] = Registration.from_json(prev, str(out))
                     continue
             except ValueError:
@@ -309,10 +343,12 @@ def _register_one(ctx: _Context, row, features) -> Registration:
         rec.features = "sift"
         save_keep(work / f"{row.image_id}.npz", keep)
     if ctx.learned and (rec is None or rec.status != "registered"):
-        sift_rec = rec
+        sift_rec, keep = rec, {}
         rec = register_learned(
-            path, ctx.frames, ctx.matcher, cfg, metric=ctx.metric, ground_z=ctx.ground_z, alignment=ctx.alignment
-        )
+            path, ctx.frames, ctx.matcher, cfg, metric=ctx.metric, ground_z=ctx.ground_z, alignment=ctx.alignment,
+            keep=keep,
+        )  # fmt: skip
+        save_keep(learned_keep_path(ctx.layout, row.image_id), keep)
         rec.features = "aliked-lightglue"
         if sift_rec is not None:  # what SIFT found first (sift+aliked-lightglue)
             rec.sift_attempt = {k: getattr(sift_rec, k) for k in ("status", "failure_reason", "num_inliers")}
@@ -372,11 +408,47 @@ def _propagate(ctx: _Context, records: dict[str, Registration]) -> int:
     return n
 
 
+def _learned_keeps(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, dict], dict[int, np.ndarray]]:
+    """The photos' learned features and correspondences for joint registration, with one point-id space:
+    (keeps by photo id, point id -> (3,) model frame).
+
+    Each photo's triangulated points get ids of their own (photo by photo, in id order). A photo without saved
+    learned features (registered by SIFT first) gets its ALIKED features now: it takes part in the sub-model
+    through its historic matches, with no cross-temporal observations of the learned path.
+    """
+    if ctx.matcher is None:
+        from histscene.build.learned import LearnedMatcher
+
+        ctx.matcher = LearnedMatcher(ctx.cfg)
+    manifest = read_manifest(ctx.layout, "historic")
+    paths = dict(zip(manifest["image_id"], manifest["path"], strict=True))
+    keeps, xyz, base = {}, {}, 0
+    for photo in sorted(records):
+        keep = load_keep(learned_keep_path(ctx.layout, photo))
+        if keep is None:
+            path = ctx.layout.abs(paths[photo])
+            if not path.exists():
+                continue
+            f = ctx.matcher.extract(read_rgb(path), ctx.cfg.learned.max_side)
+            keep = {"kp": f.kp, "desc": f.desc, "size": np.array(f.size)}
+        points = np.asarray(keep.get("xyz", np.zeros((0, 3))), float).reshape(-1, 3)
+        for key in ("pid", "inlier_pid"):
+            if key in keep:
+                keep[key] = np.asarray(keep[key], int) + base
+        xyz.update({base + i: p for i, p in enumerate(points)})
+        base += len(points)
+        keeps[photo] = keep
+    return keeps, xyz
+
+
 def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, Registration], dict | None]:
     """Joint registration (:mod:`histscene.build.joint`): the records combined with the joint ones, and its report.
 
-    Recomputed on every run from the photos' saved features (``registration/work/<id>.npz``); the per-photo
-    records on disk stay the photo-by-photo ones. Report: ``registration/joint.json``.
+    On the learned features wherever the register stage uses them (their historic matches by LightGlue, their
+    cross-temporal correspondences into the points triangulated for each photo, the learned acceptance rule),
+    else on SIFT. Recomputed on every run from the photos' saved features (``registration/work/<id>.npz``,
+    ``<id>.learned.npz``); the per-photo records on disk stay the photo-by-photo ones. Report:
+    ``registration/joint.json``.
     """
     from histscene.build.joint import combine, register_jointly
     from histscene.build.rigs import duplicate_primary
@@ -384,26 +456,33 @@ def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, R
     cfg = ctx.cfg
     if not cfg.joint.enabled or cfg.naive:
         return records, None
-    if not ctx.sift:
-        report = {"skipped": "joint registration uses the SIFT path's features and matches (build.register.features)"}
-        write_json(ctx.layout.registration_joint, report)
-        return records, report
-    keeps = {i: k for i in records if (k := load_keep(ctx.layout.registration_work / f"{i}.npz")) is not None}
-    if ctx.index is None:
-        ctx.index = PointIndex.build(ctx.model, ctx.layout.database)
     manifest = read_manifest(ctx.layout, "historic")
     ids = dict(zip(manifest["path"], manifest["image_id"], strict=True))
     duplicates = {ids[d]: ids[p] for d, p in duplicate_primary(manifest).items()}  # byte-identical photos
+    if _joint_learned(ctx):
+        from histscene.build.learned import learned_pair_match
+
+        features = "aliked-lightglue"
+        keeps, xyz = _learned_keeps(ctx, records)
+        rule, pair_match = learned_rule(cfg), learned_pair_match(ctx.matcher, cfg)
+    else:
+        features = "sift"
+        keeps = {i: k for i in records if (k := load_keep(ctx.layout.registration_work / f"{i}.npz")) is not None}
+        if ctx.index is None:
+            ctx.index = PointIndex.build(ctx.model, ctx.layout.database)
+        xyz, rule, pair_match = ctx.index.xyz, cfg, None
     with tempfile.TemporaryDirectory(dir=ctx.layout.registration_work.parent) as tmp:
         joint, report = register_jointly(
-            keeps, records, ctx.index.xyz, cfg, metric=ctx.metric, ground_z=ctx.ground_z, tmp=Path(tmp),
-            duplicates=duplicates,
+            keeps, records, xyz, rule, metric=ctx.metric, ground_z=ctx.ground_z, tmp=Path(tmp),
+            duplicates=duplicates, pair_match=pair_match, alignment=ctx.alignment,
         )  # fmt: skip
+    report["features"] = features
     combined, taken = combine(records, joint, cfg.joint)
     for photo in taken:
         rec, j = combined[photo], combined[photo].joint
         rec.provenance = {
-            "method": method_description(cfg) + " + historic sub-model (COLMAP) attached in one joint adjustment",
+            "method": method_description(cfg, features)
+            + " + historic sub-model (COLMAP) attached in one joint adjustment",
             "reached": "jointly",
             "sub_model": j.get("sub_model"),
             "sub_model_photos": j.get("sub_model_photos"),
@@ -475,9 +554,12 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     model = load_model(layout, frame="enu")
     layout.registration_work.mkdir(parents=True, exist_ok=True)
     spread = hashlib.sha256(json.dumps(alignment.get("bootstrap"), sort_keys=True).encode()).hexdigest()[:12]
+    # a record does not depend on joint registration, which runs after every photo's own (a change there reuses them)
+    register = dataclasses.replace(scene.build.register, joint=JointConfig())
+    per_photo = dataclasses.replace(scene, build=dataclasses.replace(scene.build, register=register))
     settings = json.dumps(
         {
-            "register": scene.digest("build", "register"),
+            "register": per_photo.digest("build", "register"),
             "features": cfg.features,
             "model": alignment["enu_from_model"],
             "alignment": spread,

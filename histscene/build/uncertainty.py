@@ -67,7 +67,7 @@ class Sigma:
                                   ("alignment", spread(self.alignment))) if v is not None}  # fmt: skip
 
 
-def _rms_spread(centres: np.ndarray, rotations: np.ndarray, ref_rotation: np.ndarray) -> Spread:
+def rms_spread(centres: np.ndarray, rotations: np.ndarray, ref_rotation: np.ndarray) -> Spread:
     """RMS deviation of sampled centres (B, 3) and cam_from_world rotations (B, 3, 3) about their mean."""
     c = centres - centres.mean(0)
     rv = Rotation.from_matrix(rotations @ ref_rotation.T).as_rotvec()
@@ -112,7 +112,7 @@ def bootstrap_spread(
         rotations.append(ref.pose.rotation)
     if len(centres) < 2:
         return None
-    return _rms_spread(np.array(centres), np.array(rotations), pose.rotation)
+    return rms_spread(np.array(centres), np.array(rotations), pose.rotation)
 
 
 # --------------------------------------------------------------------------- the GPS alignment's own spread
@@ -166,7 +166,7 @@ def alignment_spread(pose: Pose, deltas: list[Sim3]) -> Spread | None:
     if len(deltas) < 2:
         return None
     moved = [d.transform_pose(pose) for d in deltas]
-    return _rms_spread(np.array([p.centre for p in moved]), np.array([p.rotation for p in moved]), pose.rotation)
+    return rms_spread(np.array([p.centre for p in moved]), np.array([p.rotation for p in moved]), pose.rotation)
 
 
 def read_alignment_deltas(alignment: dict) -> list[Sim3]:

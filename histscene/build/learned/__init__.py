@@ -27,6 +27,7 @@ from histscene.build.learned.matcher import (
     LearnedMatcher,
     cached_features,
     features_tag,
+    learned_pair_match,
     mutual_neighbours,
     verified_match,
 )
@@ -44,6 +45,6 @@ from histscene.build.learned.weights import (
 __all__ = [
     "LEARNED_FILES", "WEIGHTS_ENV", "WEIGHT_FILES", "WHEEL_MEMBERS", "ContemporaryFrames", "Features",
     "LearnedMatcher", "cached_features", "correspondences", "features_tag", "fetch_weights", "install_weights",
-    "learned_database", "match_contemporary", "mutual_neighbours", "overlap_pairs", "triangulate", "verified_match",
-    "weight_paths", "weights_dir",
+    "learned_database", "learned_pair_match", "match_contemporary", "mutual_neighbours", "overlap_pairs",
+    "triangulate", "verified_match", "weight_paths", "weights_dir",
 ]  # fmt: skip

@@ -110,6 +110,26 @@ def verified_match(matcher, a: Features, b: Features, max_error_px: float) -> tu
     return len(m), (m[inliers] if inliers is not None else m[:0])
 
 
+def learned_pair_match(matcher, cfg: RegisterConfig):
+    """LightGlue + fundamental-matrix RANSAC between two historic photos' saved ALIKED features (``kp``, ``desc``,
+    ``size``), as a ``pair_match(keep_a, keep_b) -> (K, 2)`` for :func:`histscene.build.joint.match_historic`:
+    empty unless ≥ ``joint.min_pair_inliers`` verified matches that are ≥ ``joint.min_pair_inlier_ratio`` of
+    LightGlue's."""
+    jc = cfg.joint
+
+    def features(keep: dict) -> Features:
+        return Features(np.asarray(keep["kp"], np.float64), np.asarray(keep["desc"], np.float32),
+                        tuple(int(v) for v in keep["size"]))  # fmt: skip
+
+    def pair_match(ka: dict, kb: dict) -> np.ndarray:
+        raw, m = verified_match(matcher, features(ka), features(kb), cfg.verify_max_error_px)
+        if len(m) < jc.min_pair_inliers or len(m) < jc.min_pair_inlier_ratio * raw:
+            return np.zeros((0, 2), int)
+        return np.asarray(m, int)
+
+    return pair_match
+
+
 def mutual_neighbours(a: np.ndarray, b: np.ndarray, min_similarity: float = 0.75) -> int:
     """Number of mutual nearest neighbours between two sets of L2-normalised descriptors a (N, D), b (M, D) whose
     cosine similarity is at least ``min_similarity`` (retrieval score; ``kornia.feature.match_mnn``)."""
