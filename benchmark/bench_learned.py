@@ -158,6 +158,60 @@ def pose_quantiles(records: list[dict], key: str) -> dict | None:
     return {"n": len(vals), "min": float(np.min(vals)), "median": float(np.median(vals)), "max": float(np.max(vals))}
 
 
+def joint_summary(layout: SceneLayout) -> dict:
+    """Joint registration (``registration/joint.json``) and the stage's combined table: the sub-models, the photos
+    registered in all (by tier and how they were reached, with their overlays), and for every photo that both
+    the joint adjustment and its own registration gave a calibrated σ, the two (within the model)."""
+    import pandas as pd
+
+    joint = read_json(layout.registration_joint)
+    table = pd.read_parquet(layout.registration)
+    reg = table[table.status == "registered"]
+    reached = [json.loads(p).get("reached") for p in reg.provenance]
+    both = {}
+    for photo, j in sorted(joint.get("photos", {}).items()):
+        alone = read_json(layout.registration_work / f"{photo}.json")
+        if j.get("model_sigma_center_m") is not None and alone.get("model_sigma_center_m") is not None:
+            both[photo] = {
+                "centre_sigma_m_alone_vs_joint": [alone["model_sigma_center_m"], j["model_sigma_center_m"]],
+                "rotation_sigma_deg_alone_vs_joint": [alone["model_sigma_rotation_deg"], j["model_sigma_rotation_deg"]],
+                "status_alone_vs_joint": [alone["status"], j.get("status")],
+                "joint_reason": j.get("failure_reason"),
+            }
+    return {
+        "features": joint.get("features"),
+        "seconds": joint.get("seconds"),
+        "match_seconds": joint.get("match_seconds"),
+        "candidate_pairs": joint.get("candidate_pairs"),
+        "matched_pairs": joint.get("matched_pairs"),
+        "photos_matched": joint.get("photos_matched"),
+        "same_scan_left_out": joint.get("same_scan_left_out"),
+        "duplicates_left_out": joint.get("duplicates_left_out"),
+        "sub_models": [
+            {
+                k: m.get(k)
+                for k in (
+                    "photos",
+                    "attached",
+                    "reason",
+                    "cross_temporal_observations",
+                    "cross_temporal_rmse_px",
+                    "attached_photos",
+                    "refused_photos",
+                    "bootstrap_seconds",
+                )
+            }
+            for m in joint.get("sub_models", [])
+        ],  # fmt: skip
+        "registered_jointly": joint.get("registered_jointly"),
+        "registered_in_all": len(reg),
+        "registered_by_tier": dict(Counter(reg.tier.fillna("?"))),
+        "registered_by_reached": dict(Counter(r or "?" for r in reached)),
+        "registered_with_overlay": sum(1 for i in reg.image_id if any(layout.overlays_dir.glob(f"{i}_*.png"))),
+        "sigma_alone_vs_joint": both,
+    }
+
+
 def summarise(scene_dir: Path) -> dict:
     layout = SceneLayout(scene_dir)
     recon = read_json(layout.reconstruct_report)
@@ -236,6 +290,8 @@ def summarise(scene_dir: Path) -> dict:
             path.stem: pose_summary(r) for path, r in zip(paths, records, strict=True) if r["status"] == "registered"
         },
     }
+    if layout.registration_joint.exists():
+        out["joint"] = joint_summary(layout)
     if layout.splits.exists():  # the test split takes the registered photos accepted in review
         splits = read_json(layout.splits)
         out["split"] = {"test": splits["test"], "test_tiers": splits.get("test_tiers"), "how": splits.get("how")}

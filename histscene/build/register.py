@@ -175,12 +175,14 @@ def register_learned(
         width=w, height=h, num_features=len(query.kp), feature_scale=feature_scale(w, h, cfg.learned.max_side),
         extract_seconds=time.perf_counter() - t0,
     )  # fmt: skip
+    if keep is not None:
+        keep.update(kp=query.kp, desc=query.desc, size=np.array(query.size))
     if len(query.kp) == 0:
         rec.failure_reason = "no ALIKED keypoints (blank or featureless image)"
         return rec
     q, xyz, stats = correspondences(query, frames, matcher, cfg)
     if keep is not None:
-        keep.update(kp=query.kp, desc=query.desc, size=np.array(query.size), xyz=xyz)
+        keep["xyz"] = xyz
     rec.retrieved_frames, rec.verified_frames = stats["retrieved_frames"], stats["verified_frames"]
     rec.num_matches = stats["verified"]
     rec.num_lifted, rec.lifted_by = stats["lifted"], stats["lifted_by"]
