@@ -168,7 +168,8 @@ def match_historic(
 
 
 SAME_SCAN_SHARE = 0.9  # matches that fit one 2-D similarity for two photos to count as the same scan, at least
-SAME_SCAN_TOL = 0.005  # ... within this fraction of the image diagonal
+SAME_SCAN_TOL = 0.002  # ... within this fraction of the image diagonal
+SAME_SCAN_MATCHED = 0.6  # ... and matches of at least this share of the smaller photo's keypoints
 
 
 def same_scans(
@@ -176,10 +177,13 @@ def same_scans(
 ) -> dict[str, str]:
     """Photos that are the same scan at another size (or a crop of it): photo id -> the photo it repeats.
 
-    A pair is one scan when ≥ ``SAME_SCAN_SHARE`` of its verified matches fit one 2-D similarity (scale,
-    rotation, shift: OpenCV's RANSAC ``estimateAffinePartial2D``) within ``SAME_SCAN_TOL`` of the image
-    diagonal; views of a building from two places never do. Of each group of one scan the image with most pixels
-    (on a tie the first id) is kept.
+    A pair is one scan when its verified matches are ≥ ``SAME_SCAN_MATCHED`` of the smaller photo's keypoints
+    and ≥ ``SAME_SCAN_SHARE`` of them fit one 2-D similarity (scale, rotation, shift: OpenCV's RANSAC
+    ``estimateAffinePartial2D``) within ``SAME_SCAN_TOL`` of the image diagonal. Both are needed: two frontal
+    views of a flat façade from different distances fit a similarity nearly as well (montbenon-dev: 92 % of the
+    matches within 0.5 % of the diagonal, 69 % within 0.2 %, 50 % of the keypoints matched), where a scan at
+    half size gives 97 % within 0.2 % with 71 % of its keypoints matched. Of each group of one scan the image
+    with most pixels (on a tie the first id) is kept.
     """
     group = {i: i for pair in matches for i in pair}  # union-find over the pairs that are one scan
 
@@ -189,7 +193,7 @@ def same_scans(
         return i
 
     for (a, b), m in sorted(matches.items()):
-        if len(m) < 8:
+        if len(m) < 8 or len(m) < SAME_SCAN_MATCHED * min(len(keeps[a]["kp"]), len(keeps[b]["kp"])):
             continue
         ua = np.asarray(keeps[a]["kp"], np.float32)[m[:, 0]]
         ub = np.asarray(keeps[b]["kp"], np.float32)[m[:, 1]]

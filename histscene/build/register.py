@@ -201,14 +201,19 @@ def learned_rule(cfg: RegisterConfig) -> RegisterConfig:
     Below it the inlier bootstrap cannot see the focal length / distance trade-off that the points' shared error
     drives: on the demo, distant learned views 12 m and 16 m off stated a calibrated σ of 2.7 m and 4.4 m with
     depth spreads of 5 % and 3 %, while every learned pose spanning ≥ 49 % was within 1σ (docs/REGISTRATION.md).
+    Joint registration's bound on a sub-model's cross-temporal RMSE (``joint.max_cross_rmse_px``, set for SIFT)
+    is scaled by the same ratio as the per-photo RMSE bound (``learned.max_rmse_px / acceptance.max_rmse_px``).
     """
     a = cfg.acceptance
+    # joint registration's support bound on the sub-model's cross-temporal RMSE scales with the per-photo one
+    rmse_scale = cfg.learned.max_rmse_px / a.max_rmse_px
     return dataclasses.replace(
         cfg,
         acceptance=dataclasses.replace(
             cfg.acceptance, max_rmse_px=cfg.learned.max_rmse_px,
             coarse_min_depth_spread=max(a.coarse_min_depth_spread, a.learned_coarse_min_depth_spread),
         ),
+        joint=dataclasses.replace(cfg.joint, max_cross_rmse_px=cfg.joint.max_cross_rmse_px * rmse_scale),
     )  # fmt: skip
 
 
