@@ -104,7 +104,7 @@ def test_attached_submodel_recovers_similarity_and_poses(tmp_path):
 
 
 def _matches(keeps, cfg):
-    from histscene.build.joint import match_historic
+    from histscene.build.joint_pairs import match_historic
 
     return match_historic(keeps, cfg)[0]
 
@@ -176,7 +176,7 @@ def test_combine_modes(combine_mode):
 
 
 def test_candidate_pairs_vote_for_overlapping_photos():
-    from histscene.build.joint import candidate_pairs
+    from histscene.build.joint_pairs import candidate_pairs
 
     keeps, _, _, _ = _scene(5)
     rng = np.random.default_rng(2)

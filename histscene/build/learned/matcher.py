@@ -112,7 +112,7 @@ def verified_match(matcher, a: Features, b: Features, max_error_px: float) -> tu
 
 def learned_pair_match(matcher, cfg: RegisterConfig):
     """LightGlue + fundamental-matrix RANSAC between two historic photos' saved ALIKED features (``kp``, ``desc``,
-    ``size``), as a ``pair_match(keep_a, keep_b) -> (K, 2)`` for :func:`histscene.build.joint.match_historic`:
+    ``size``), as a ``pair_match(keep_a, keep_b) -> (K, 2)`` for :func:`histscene.build.joint_pairs.match_historic`:
     empty unless ≥ ``joint.min_pair_inliers`` verified matches that are ≥ ``joint.min_pair_inlier_ratio`` of
     LightGlue's."""
     jc = cfg.joint
