@@ -36,7 +36,6 @@ import logging
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
@@ -44,8 +43,7 @@ from histscene.build.joint_bundle import Adjusted, Observations, adjust
 from histscene.build.joint_pairs import match_historic, same_scans
 from histscene.build.pose_solve import Registration, acceptance, exact_tier_only, reprojection, tier
 from histscene.build.refine import pose_std
-from histscene.build.uncertainty import Sigma, Spread, alignment_spread, rms_spread
-from histscene.build.uncertainty import combine as combine_sigma
+from histscene.build.uncertainty import Spread, alignment_spread, rms_spread, sigma_of
 from histscene.config import JointConfig, RegisterConfig
 from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3
 
@@ -383,11 +381,7 @@ def _joint_record(
     if bootstrap is not None:
         cov = Spread(float(centre_std), float(rot_std))
         align = alignment_spread(pose, alignment or []) if cfg.uncertainty.alignment and metric else None
-        ucfg = cfg.uncertainty
-        sigma = Sigma(
-            *combine_sigma(cov, bootstrap, align, ucfg), *combine_sigma(cov, bootstrap, None, ucfg),
-            covariance=cov, bootstrap=bootstrap, alignment=align,
-        )  # fmt: skip
+        sigma = sigma_of(cov, bootstrap, align, cfg.uncertainty)
         rec.sigma_center_m, rec.sigma_rotation_deg = sigma.centre_m, sigma.rotation_deg
         rec.model_sigma_center_m, rec.model_sigma_rotation_deg = sigma.model_centre_m, sigma.model_rotation_deg
         rec.sigma_terms = sigma.to_json() | {"bootstrap_of": "joint adjustment, cross-temporal observations resampled"}
@@ -435,7 +429,6 @@ def register_jointly(
     duplicates = {d: p for d, p in (duplicates or {}).items() if d in keeps}
     keeps = {i: k for i, k in keeps.items() if i in records and len(k.get("kp", ())) and i not in duplicates}
     matches, n_candidates = match_historic(keeps, cfg, pair_match)
-    cv2.setRNGSeed(0)  # RANSAC of the same-scan test: the same answer on every run
     repeats = same_scans(matches, keeps, {i: (records[i].width, records[i].height) for i in keeps})
     matches = {pair: m for pair, m in matches.items() if not set(pair) & set(repeats)}
     matched = sorted({i for pair in matches for i in pair})

@@ -98,6 +98,7 @@ def same_scans(
     half size gives 97 % within 0.2 % with 71 % of its keypoints matched. Of each group of one scan the image
     with most pixels (on a tie the first id) is kept.
     """
+    cv2.setRNGSeed(0)  # the similarity's RANSAC: the same answer on every run
     group = {i: i for pair in matches for i in pair}  # union-find over the pairs that are one scan
 
     def root(i: str) -> str:

@@ -415,20 +415,21 @@ def _propagate(ctx: _Context, records: dict[str, Registration]) -> int:
     return n
 
 
-def _learned_keeps(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, dict], dict[int, np.ndarray]]:
+def _learned_keeps(
+    ctx: _Context, records: dict[str, Registration], paths: dict[str, str]
+) -> tuple[dict[str, dict], dict[int, np.ndarray]]:
     """The photos' learned features and correspondences for joint registration, with one point-id space:
     (keeps by photo id, point id -> (3,) model frame).
 
     Each photo's triangulated points get ids of their own (photo by photo, in id order). A photo without saved
     learned features (registered by SIFT first) gets its ALIKED features now: it takes part in the sub-model
-    through its historic matches, with no cross-temporal observations of the learned path.
+    through its historic matches, with no cross-temporal observations of the learned path. ``paths``: photo id ->
+    its image, relative to the scene folder.
     """
     if ctx.matcher is None:
         from histscene.build.learned import LearnedMatcher
 
         ctx.matcher = LearnedMatcher(ctx.cfg)
-    manifest = read_manifest(ctx.layout, "historic")
-    paths = dict(zip(manifest["image_id"], manifest["path"], strict=True))
     keeps, xyz, base = {}, {}, 0
     for photo in sorted(records):
         keep = load_keep(learned_keep_path(ctx.layout, photo))
@@ -470,7 +471,7 @@ def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, R
         from histscene.build.learned import learned_pair_match
 
         features = "aliked-lightglue"
-        keeps, xyz = _learned_keeps(ctx, records)
+        keeps, xyz = _learned_keeps(ctx, records, dict(zip(manifest["image_id"], manifest["path"], strict=True)))
         rule, pair_match = learned_rule(cfg), learned_pair_match(ctx.matcher, cfg)
     else:
         features = "sift"

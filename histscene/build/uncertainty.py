@@ -225,7 +225,11 @@ def calibrated_sigma(
         pts2d, pts3d, pose, focal_px, width, height, samples=cfg.bootstrap_samples,
         seed=cfg.seed if seed is None else seed, pp_prior_frac=pp_prior_frac,
     )  # fmt: skip
-    align = alignment_spread(pose, alignment or [])
+    return sigma_of(cov, boot, alignment_spread(pose, alignment or []), cfg)
+
+
+def sigma_of(cov: Spread, boot: Spread | None, align: Spread | None, cfg: UncertaintyConfig) -> Sigma:
+    """The calibrated σ from its terms (:func:`combine`): published (with the alignment) and within the model."""
     centre, rotation = combine(cov, boot, align, cfg)
     model_centre, model_rotation = combine(cov, boot, None, cfg)
     return Sigma(
