@@ -2,11 +2,17 @@
 
     nice -n 5 python benchmark/bench_pixel_rows.py --scene demo-tiny --root ROOT [--rows no_adaptation ...]
         [--localiser tiny] [--translator cpu] [--inerf cpu]
+    python benchmark/bench_pixel_rows.py --scene demo --root ROOT --rows no_adaptation histrenerf \
+        --localiser cpu --translator cpu --out benchmark/results/histrenerf_demo_cpu.json
 
 Each row through ``baselines.registry.run_baseline`` (predictions under ``<scene>/predictions/``) and
 ``histscene.evaluation.evaluate``; writes MTE, MAE, recalls with bootstrap intervals, the iNeRF summary (how
 many refinements lowered the grey loss, median move) and wall times to
 benchmark/results/pixel_rows_<scene>.json, with the load average (a shared machine: not speed figures).
+``--translator`` is the translation preset of the pixel rows and the token CycleGAN's preset of the
+``histrenerf`` rows. With ``no_adaptation`` among the rows, every other row also gets its gain over it: the
+relative fall of MTE and MAE, ``1 - row / no_adaptation``, over the queries both localised, with a paired
+bootstrap interval (queries resampled, seeded) and whether that interval excludes 0.
 """
 
 from __future__ import annotations
@@ -40,7 +46,9 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     for name in args.rows:
         kw = {"preset": args.localiser}
-        if not name.startswith("no_adaptation"):
+        if name.startswith("histrenerf"):
+            kw["cyclegan_preset"] = args.translator
+        elif not name.startswith("no_adaptation"):
             kw["translator_preset"] = args.translator
             if args.min_images is not None:
                 kw["translator_overrides"] = {"min_images": args.min_images}
@@ -65,15 +73,45 @@ def main() -> None:
             "inerf_seconds_per_query": [r.get("seconds") for r in meta.get("inerf", {}).get("per_query", {}).values()],
         }
         print(name, rows[name], flush=True)
+    gains = {n: paired_gain(layout.dir / "eval" / "no_adaptation", layout.dir / "eval" / n) for n in rows
+             if "no_adaptation" in rows and n != "no_adaptation"}  # fmt: skip
     results = {
         "what": f"Table 2 rows on {args.scene} (localiser {args.localiser}, translator {args.translator}, "
         f"iNeRF {args.inerf}); MTE metres, MAE degrees, 95 % bootstrap intervals",
         "rows": rows,
+        "gain_over_no_adaptation": gains,
         "load_average_1min": {"start": round(load0, 2), "end": round(os.getloadavg()[0], 2)},
     }
     out = args.out or RESULTS / f"pixel_rows_{args.scene}.json"
     write_json(out, results)
     print(f"wrote {out}")
+
+
+def paired_gain(base_dir: Path, row_dir: Path, *, samples: int = 2000, seed: int = 0) -> dict:
+    """A row's relative gain over the base row, ``1 - mean(row) / mean(base)`` for the centre error (MTE, m) and
+    the rotation error (MAE, °), over the queries both localised, with a paired 95 % bootstrap interval."""
+    import numpy as np
+    import pandas as pd
+
+    base = pd.read_csv(base_dir / "per_query.csv").set_index("query_id")
+    row = pd.read_csv(row_dir / "per_query.csv").set_index("query_id")
+    both = base.index[(base.status == "localised")].intersection(row.index[row.status == "localised"])
+    out: dict = {"queries_both_localised": len(both), "bootstrap_samples": samples, "seed": seed}
+    if len(both) < 2:
+        return out
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(both), (samples, len(both)))
+    for key, col in (("mte", "translation_error"), ("mae", "rotation_error_deg")):
+        b, r = base.loc[both, col].to_numpy(float), row.loc[both, col].to_numpy(float)
+        gain = 1.0 - r.mean() / b.mean()
+        boot = 1.0 - r[idx].mean(1) / b[idx].mean(1)
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        out[key] = {
+            "base_mean": float(b.mean()), "row_mean": float(r.mean()), "gain": float(gain),
+            "ci95": [float(lo), float(hi)], "interval_excludes_0": bool(lo > 0 or hi < 0),
+            "base_median": float(np.median(b)), "row_median": float(np.median(r)),
+        }  # fmt: skip
+    return out
 
 
 if __name__ == "__main__":
