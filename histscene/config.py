@@ -243,7 +243,7 @@ class PropagationConfig:
 class JointConfig:
     """``[build.register.joint]``: the archival photos reconstructed together, attached in one adjustment."""
 
-    enabled: bool = False  # reconstruct the historic photos among themselves and attach the sub-model(s)
+    enabled: bool = True  # reconstruct the historic photos among themselves and attach the sub-model(s)
     pairs_per_photo: int = 8  # photos each is matched with (most descriptor votes; 0: every pair)
     min_pair_inliers: int = 20  # a historic pair counts with this many fundamental-matrix inliers
     min_pair_inlier_ratio: float = 0.35  # ... and this share of its ratio-test matches
@@ -259,11 +259,17 @@ class JointConfig:
     loss_px: float = 2.0  # Huber scale of the joint adjustment's reprojection residuals, px
     combine: str = "fill"  # fill (joint poses for photos not registered alone) | fill+better (+ where σ is smaller)
     bootstrap_samples: int = 16  # re-adjustments on resampled cross-temporal observations (calibrated σ; < 2: raw σ)
+    bridges: bool = False  # learned path: photos SIFT registered alone take part too (historic matches only)
+    sift_path: bool = False  # also run where the register stage runs SIFT alone (demo: no photo added, minutes)
+    centre_inflation: float = 1.4  # joint σ: × [build.register.uncertainty]'s centre inflation (demo fit)
+    rotation_inflation: float = 1.9  # joint σ: × its rotation inflation (demo fit, docs/REGISTRATION.md §2.2)
 
     CHOICES: ClassVar[dict] = {"combine": ("fill", "fill+better")}
+    RANGES: ClassVar[dict] = {"centre_inflation": (0.0, 100.0, True), "rotation_inflation": (0.0, 100.0, True)}
 
     def __post_init__(self) -> None:
         check_choices(type(self), vars(self), "build.register.joint")
+        check_ranges(type(self), vars(self), "build.register.joint")
 
 
 @dataclass(kw_only=True)

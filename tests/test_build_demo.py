@@ -344,3 +344,53 @@ def test_joint_registration_on_the_learned_features(tiny, tmp_path, published_we
         assert rotation_angle_deg(est.rotation, true.rotation) < 5.0, row.image_id
         assert np.linalg.norm(est.centre - true.centre) < 2.0, row.image_id
     assert summary["jointly"] == sum(json.loads(p)["reached"] == "jointly" for p in table.provenance)
+
+
+def test_joint_registration_leaves_out_what_sift_registered_unless_bridges(tiny, tmp_path, published_weights):
+    """With SIFT first and learned where it fails, the learned joint step takes the photos the learned path saw;
+    the photos SIFT registered alone (no learned cross-temporal observations) are left out, or take part as
+    bridges with ``joint.bridges`` (their own records reused)."""
+    import dataclasses
+
+    from histscene.config import JointConfig
+
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    learned = LearnedConfig(weights_dir=str(published_weights), max_keypoints=512, max_side=480, top_k=3)
+    joint = JointConfig(enabled=True, min_pair_inliers=15, mapper_init_min_inliers=30, min_cross_inliers=12)
+    cfg.build.register = dataclasses.replace(
+        cfg.build.register, features="sift+aliked-lightglue", learned=learned, joint=joint
+    )
+    register_stage.run(scene=cfg, layout=layout, overwrite=True)
+    work = layout.registration_work
+    records = {p.stem: json.loads(p.read_text()) for p in work.glob("*.json")}
+    by_sift = sorted(i for i, r in records.items() if r["features"] == "sift" and r["status"] == "registered")
+    learned_seen = sorted(p.name.removesuffix(".learned.npz") for p in work.glob("*.learned.npz"))
+    assert by_sift and sorted(set(records) - set(by_sift)) == learned_seen
+    report = json.loads(layout.registration_joint.read_text())
+    assert report["sift_registered"] == {"bridges": False, "left_out": by_sift}
+    assert report["photos_with_features"] == len(learned_seen)
+    stamps = {p.name: p.stat().st_mtime_ns for p in work.glob("*.json")}
+    cfg.build.register = dataclasses.replace(cfg.build.register, joint=dataclasses.replace(joint, bridges=True))
+    register_stage.run(scene=cfg, layout=layout)
+    assert {p.name: p.stat().st_mtime_ns for p in work.glob("*.json")} == stamps
+    report = json.loads(layout.registration_joint.read_text())
+    assert report["sift_registered"] == {"bridges": True, "left_out": []}
+    assert report["photos_with_features"] == len(records)
+
+
+def test_joint_registration_runs_on_the_learned_features_only_by_default(tiny, tmp_path):
+    """On by default, the joint step runs where the learned features do: on SIFT alone it is skipped unless
+    ``joint.sift_path``, and an earlier run's joint report is removed (it would not describe this run)."""
+    import dataclasses
+
+    layout = SceneLayout(tmp_path / "demo-tiny")
+    shutil.copytree(tiny.dir, layout.dir)
+    cfg = get_scene_config("demo-tiny")
+    assert cfg.build.register.joint.enabled and not cfg.build.register.joint.sift_path
+    cfg.build.register = dataclasses.replace(cfg.build.register, features="sift")
+    layout.registration_joint.parent.mkdir(parents=True, exist_ok=True)
+    layout.registration_joint.write_text('{"features": "aliked-lightglue"}')
+    summary = register_stage.run(scene=cfg, layout=layout, overwrite=True)
+    assert not layout.registration_joint.exists() and summary["jointly"] == 0

@@ -83,8 +83,12 @@ def test_attached_submodel_recovers_similarity_and_poses(tmp_path):
         # observations, inflated as for a photo registered alone; the rule judges it
         boot = rec.sigma_terms["bootstrap"]
         assert boot["centre_m"] > 0 and boot["rotation_deg"] > 0
-        k = cfg.uncertainty.centre_inflation
+        # the joint inflation (fitted on the demo's joint poses) on top of the photo-by-photo one
+        k = cfg.uncertainty.centre_inflation * cfg.joint.centre_inflation
         assert rec.model_sigma_center_m == pytest.approx(k * max(rec.centre_std_m, boot["centre_m"]))
+        k = cfg.uncertainty.rotation_inflation * cfg.joint.rotation_inflation
+        assert rec.model_sigma_rotation_deg == pytest.approx(k * max(rec.rotation_std_deg, boot["rotation_deg"]))
+        assert rec.sigma_terms["joint_inflation"] == {"centre": 1.4, "rotation": 1.9}
         assert centre < 2 * rec.model_sigma_center_m + 0.05
         assert abs(rec.focal_px - truth[photo][1]) / truth[photo][1] < 0.02
         assert rec.centre_std_m < 1.0 and rec.joint["cross_temporal_photo"] >= 10
@@ -254,3 +258,28 @@ def test_the_same_scan_at_another_size_is_left_out(tmp_path):
     assert report["same_scan_left_out"] == {"h5": "h1"}
     assert "h5" not in out and "h5" not in report["sub_models"][0]["photos"]
     assert report["sub_models"][0]["attached"] and out["h1"].status == "registered"
+
+
+def test_a_photos_own_record_does_not_depend_on_the_joint_settings():
+    """The per-photo records' settings key reads all of [build.register] but its joint table."""
+    import dataclasses
+
+    from histscene.build.register import per_photo_digest
+    from histscene.config import get_scene_config
+
+    scene = get_scene_config("demo")
+
+    def with_register(**changes):
+        reg = dataclasses.replace(scene.build.register, **changes)
+        return dataclasses.replace(scene, build=dataclasses.replace(scene.build, register=reg))
+
+    joint = dataclasses.replace(scene.build.register.joint, enabled=True, centre_inflation=3.0)
+    assert per_photo_digest(with_register(joint=joint)) == per_photo_digest(scene)
+    assert per_photo_digest(with_register(ratio_test=0.7)) != per_photo_digest(scene)
+
+
+def test_joint_inflation_must_be_positive():
+    from histscene.config import ConfigError, JointConfig
+
+    with pytest.raises(ConfigError, match="build.register.joint.rotation_inflation"):
+        JointConfig(rotation_inflation=0.0)

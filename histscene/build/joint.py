@@ -32,6 +32,7 @@ photo that the joint solution does not support: a refused or unattached photo ke
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -44,7 +45,7 @@ from histscene.build.joint_pairs import match_historic, same_scans
 from histscene.build.pose_solve import Registration, acceptance, exact_tier_only, reprojection, tier
 from histscene.build.refine import pose_std
 from histscene.build.uncertainty import Spread, alignment_spread, rms_spread, sigma_of
-from histscene.config import JointConfig, RegisterConfig
+from histscene.config import JointConfig, RegisterConfig, UncertaintyConfig
 from histscene.geometry import Pose, pose_from_rigid3d, ransac_sim3
 
 log = logging.getLogger("histscene.joint")
@@ -351,6 +352,22 @@ def _refusals(refused: dict[str, str], records, keeps, guided: bool) -> dict[str
     return out
 
 
+def joint_uncertainty(cfg: RegisterConfig) -> UncertaintyConfig:
+    """The joint σ's settings: ``[build.register.uncertainty]`` with its inflations multiplied by the joint ones.
+
+    The photo-by-photo inflations were fitted on photos registered alone; on the demo, with every photo on the
+    learned path, the joint σ so made covered the exact tier's true errors (within the model, after the best-fit
+    Sim3) in 2σ for 75 % (centre) and 80 % (rotation) of the accepted joint poses: the joint adjustment holds the
+    model's points fixed and its poses inherit their errors together, which neither the covariance nor the
+    bootstrap sees. ``joint.centre_inflation`` / ``rotation_inflation`` are the in-sample 90 % fit, rounded up
+    (``benchmark/results/joint_demo_aliked-lightglue_no-joint-inflation.json``; docs/REGISTRATION.md §2.2)."""
+    u, j = cfg.uncertainty, cfg.joint
+    return dataclasses.replace(
+        u, centre_inflation=u.centre_inflation * j.centre_inflation,
+        rotation_inflation=u.rotation_inflation * j.rotation_inflation,
+    )  # fmt: skip
+
+
 def _joint_record(
     c, photo, result: Adjusted, free, fixed, records, keeps, cfg, *, metric, ground_z, bootstrap, alignment
 ) -> Registration:
@@ -381,10 +398,13 @@ def _joint_record(
     if bootstrap is not None:
         cov = Spread(float(centre_std), float(rot_std))
         align = alignment_spread(pose, alignment or []) if cfg.uncertainty.alignment and metric else None
-        sigma = sigma_of(cov, bootstrap, align, cfg.uncertainty)
+        sigma = sigma_of(cov, bootstrap, align, joint_uncertainty(cfg))
         rec.sigma_center_m, rec.sigma_rotation_deg = sigma.centre_m, sigma.rotation_deg
         rec.model_sigma_center_m, rec.model_sigma_rotation_deg = sigma.model_centre_m, sigma.model_rotation_deg
-        rec.sigma_terms = sigma.to_json() | {"bootstrap_of": "joint adjustment, cross-temporal observations resampled"}
+        rec.sigma_terms = sigma.to_json() | {
+            "bootstrap_of": "joint adjustment, cross-temporal observations resampled",
+            "joint_inflation": {"centre": cfg.joint.centre_inflation, "rotation": cfg.joint.rotation_inflation},
+        }
     rec.depth_spread = (
         float(np.subtract(*np.percentile(depth, [90, 10])) / np.median(depth)) if len(depth) >= 6 else 0.0
     )

@@ -37,7 +37,7 @@ from histscene.build.pose_solve import Registration, feature_scale, solve_pose
 from histscene.build.propagation import load_keep, propagate, save_keep
 from histscene.build.sift import feature_stream, historic_features, sift_max_side
 from histscene.build.uncertainty import read_alignment_deltas
-from histscene.config import JointConfig, RegisterConfig, SceneConfig
+from histscene.config import RegisterConfig, SceneConfig
 from histscene.io import load_model, read_rgb
 from histscene.layout import SceneLayout, read_json, write_json, write_parquet
 
@@ -422,9 +422,9 @@ def _learned_keeps(
     (keeps by photo id, point id -> (3,) model frame).
 
     Each photo's triangulated points get ids of their own (photo by photo, in id order). A photo without saved
-    learned features (registered by SIFT first) gets its ALIKED features now: it takes part in the sub-model
-    through its historic matches, with no cross-temporal observations of the learned path. ``paths``: photo id ->
-    its image, relative to the scene folder.
+    learned features (registered by SIFT first) has no cross-temporal observations of the learned path: it is
+    left out, or with ``joint.bridges`` it gets its ALIKED features now and takes part in the sub-model through
+    its historic matches only. ``paths``: photo id -> its image, relative to the scene folder.
     """
     if ctx.matcher is None:
         from histscene.build.learned import LearnedMatcher
@@ -433,6 +433,8 @@ def _learned_keeps(
     keeps, xyz, base = {}, {}, 0
     for photo in sorted(records):
         keep = load_keep(learned_keep_path(ctx.layout, photo))
+        if keep is None and not ctx.cfg.joint.bridges:
+            continue
         if keep is None:
             path = ctx.layout.abs(paths[photo])
             if not path.exists():
@@ -462,7 +464,10 @@ def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, R
     from histscene.build.rigs import duplicate_primary
 
     cfg = ctx.cfg
-    if not cfg.joint.enabled or cfg.naive:
+    if not cfg.joint.enabled or cfg.naive or not (_joint_learned(ctx) or cfg.joint.sift_path):
+        if cfg.joint.enabled and not cfg.naive:
+            log.info("register: joint registration runs on the learned features only (build.register.joint.sift_path)")
+        ctx.layout.registration_joint.unlink(missing_ok=True)  # an earlier run's report would not describe this one
         return records, None
     manifest = read_manifest(ctx.layout, "historic")
     ids = dict(zip(manifest["path"], manifest["image_id"], strict=True))
@@ -485,6 +490,9 @@ def _joint(ctx: _Context, records: dict[str, Registration]) -> tuple[dict[str, R
             duplicates=duplicates, pair_match=pair_match, alignment=ctx.alignment,
         )  # fmt: skip
     report["features"] = features
+    if features == "aliked-lightglue":
+        left = sorted(set(records) - set(keeps))
+        report["sift_registered"] = {"bridges": cfg.joint.bridges, "left_out": left}
     combined, taken = combine(records, joint, cfg.joint)
     for photo in taken:
         rec, j = combined[photo], combined[photo].joint
@@ -551,6 +559,15 @@ def check(*, scene: SceneConfig) -> None:
         weight_paths(dataclasses.replace(scene.build.register, features=choice.register))
 
 
+def per_photo_digest(scene: SceneConfig) -> str:
+    """The digest of ``[build.register]`` that a photo's own record depends on: all of it but ``[.joint]``.
+
+    Joint registration runs after every photo's own, so a change there (or a new joint setting) reuses them."""
+    register = scene.to_dict()["build"]["register"]
+    register.pop("joint", None)
+    return hashlib.sha256(json.dumps(register, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> dict:
     """Register every historic photo of the manifest; writes the records, the table and the report."""
     choice = scene_choice(scene)
@@ -562,12 +579,9 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     model = load_model(layout, frame="enu")
     layout.registration_work.mkdir(parents=True, exist_ok=True)
     spread = hashlib.sha256(json.dumps(alignment.get("bootstrap"), sort_keys=True).encode()).hexdigest()[:12]
-    # a record does not depend on joint registration, which runs after every photo's own (a change there reuses them)
-    register = dataclasses.replace(scene.build.register, joint=JointConfig())
-    per_photo = dataclasses.replace(scene, build=dataclasses.replace(scene.build, register=register))
     settings = json.dumps(
         {
-            "register": per_photo.digest("build", "register"),
+            "register": per_photo_digest(scene),
             "features": cfg.features,
             "model": alignment["enu_from_model"],
             "alignment": spread,
@@ -590,7 +604,10 @@ def run(*, scene: SceneConfig, layout: SceneLayout, overwrite: bool = False) -> 
     summary = {**_summary(ctx, records, table, n_propagated), "features_choice": choice.to_json()}
     write_json(layout.registration_report, summary)
     n_reg, refused = summary["registered"], summary["refused_by_acceptance_rule"]
-    log.info(f"register: {n_reg}/{len(table)} historic images registered ({refused} refused by the acceptance rule)")
+    jointly = f", {summary['jointly']} of them jointly" if summary["jointly"] else ""
+    log.info(
+        f"register: {n_reg}/{len(table)} historic images registered{jointly} ({refused} refused by the acceptance rule)"
+    )
     return summary
 
 
