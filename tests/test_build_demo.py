@@ -304,23 +304,31 @@ def test_stage_registry_is_complete():
         assert callable(importlib.import_module(module).run), name
 
 
-def test_joint_registration_on_the_learned_features(tiny, tmp_path, published_weights):
-    """``[build.register.joint]`` with the learned features: the historic photos matched by LightGlue, their
-    cross-temporal correspondences into each photo's triangulated points; a change of the joint settings alone
-    reuses every photo's own record; no joint pose is falsely registered against the demo's exact truth."""
+def _joint_copy(tiny, tmp_path, published_weights, features: str):
+    """A copy of the tiny demo and its config with the learned features (``features``) and a joint step sized
+    for 8 photos: (layout, config, the joint settings)."""
     import dataclasses
 
     from histscene.config import JointConfig
-    from histscene.geometry import Pose, rotation_angle_deg
 
     layout = SceneLayout(tmp_path / "demo-tiny")
     shutil.copytree(tiny.dir, layout.dir)
     cfg = get_scene_config("demo-tiny")
     learned = LearnedConfig(weights_dir=str(published_weights), max_keypoints=512, max_side=480, top_k=3)
     joint = JointConfig(enabled=True, min_pair_inliers=15, mapper_init_min_inliers=30, min_cross_inliers=12)
-    cfg.build.register = dataclasses.replace(
-        cfg.build.register, features="aliked-lightglue", learned=learned, joint=joint
-    )
+    cfg.build.register = dataclasses.replace(cfg.build.register, features=features, learned=learned, joint=joint)
+    return layout, cfg, joint
+
+
+def test_joint_registration_on_the_learned_features(tiny, tmp_path, published_weights):
+    """``[build.register.joint]`` with the learned features: the historic photos matched by LightGlue, their
+    cross-temporal correspondences into each photo's triangulated points; a change of the joint settings alone
+    reuses every photo's own record; no joint pose is falsely registered against the demo's exact truth."""
+    import dataclasses
+
+    from histscene.geometry import Pose, rotation_angle_deg
+
+    layout, cfg, joint = _joint_copy(tiny, tmp_path, published_weights, "aliked-lightglue")
     register_stage.run(scene=cfg, layout=layout, overwrite=True)
     saved = sorted(p.name for p in layout.registration_work.glob("*.learned.npz"))
     assert len(saved) == 8  # every photo's learned features and correspondences, kept for the joint step
@@ -352,16 +360,7 @@ def test_joint_registration_leaves_out_what_sift_registered_unless_bridges(tiny,
     bridges with ``joint.bridges`` (their own records reused)."""
     import dataclasses
 
-    from histscene.config import JointConfig
-
-    layout = SceneLayout(tmp_path / "demo-tiny")
-    shutil.copytree(tiny.dir, layout.dir)
-    cfg = get_scene_config("demo-tiny")
-    learned = LearnedConfig(weights_dir=str(published_weights), max_keypoints=512, max_side=480, top_k=3)
-    joint = JointConfig(enabled=True, min_pair_inliers=15, mapper_init_min_inliers=30, min_cross_inliers=12)
-    cfg.build.register = dataclasses.replace(
-        cfg.build.register, features="sift+aliked-lightglue", learned=learned, joint=joint
-    )
+    layout, cfg, joint = _joint_copy(tiny, tmp_path, published_weights, "sift+aliked-lightglue")
     register_stage.run(scene=cfg, layout=layout, overwrite=True)
     work = layout.registration_work
     records = {p.stem: json.loads(p.read_text()) for p in work.glob("*.json")}
