@@ -61,6 +61,21 @@ def _nan(v) -> float:
     return np.nan if v is None else float(v)
 
 
+def _joint_record(alone: Registration | None, attempt: dict) -> Registration | None:
+    """A photo's record with the joint pose, σ and tier it was published with (registration/joint.json)."""
+    if alone is None:
+        return None
+    keys = (
+        "status", "failure_reason", "tier", "centre_std_m", "rotation_std_deg", "model_sigma_center_m",
+        "model_sigma_rotation_deg", "sigma_center_m", "sigma_rotation_deg", "depth_spread", "distance_m",
+    )  # fmt: skip
+    pose = attempt["pose"]
+    return dataclasses.replace(
+        alone, **{k: attempt[k] for k in keys}, qvec_wxyz=list(pose["qvec_wxyz"]), tvec=list(pose["tvec"]),
+        sigma_terms=None,
+    )  # fmt: skip
+
+
 def _rule(cfg, rec: Registration):
     """The acceptance rule the record was judged by (learned features: register.learned_rule)."""
     return learned_rule(cfg) if rec.features == "aliked-lightglue" else cfg
@@ -222,9 +237,13 @@ def main(argv=None) -> int:
     learned: list[dict] = []  # learned-feature poses with a calibrated σ, accepted or not
     refused: dict[str, list] = {}
     candidates, counts = [], {"exact": 0, "coarse": 0, "refused": 0, "failed": 0}
+    joint = read_json(layout.registration_joint) if layout.registration_joint.exists() else {}
+    jointly = set(joint.get("registered_jointly", []))
     for image_id in sorted(historic):
         path = layout.registration_work / f"{image_id}.json"
         rec = Registration.from_json(read_json(path), str(path)) if path.exists() else None
+        if image_id in jointly:  # the published pose is the joint one (registration/joint.json, the table)
+            rec = _joint_record(rec, joint["photos"][image_id])
         if rec is None or rec.qvec_wxyz is None:
             counts["failed"] += 1
             continue
@@ -250,6 +269,7 @@ def main(argv=None) -> int:
             "num_inliers": rec.num_inliers,
             "depth_spread": rec.depth_spread,
             "features": rec.features,
+            "reached": "jointly" if image_id in jointly else "alone",
         }
         row["u_c"], row["u_r"] = _uninflated(rec.sigma_terms or {}, alignment=True)
         row["m_c"], row["m_r"] = _uninflated(rec.sigma_terms or {}, alignment=False)
@@ -258,12 +278,14 @@ def main(argv=None) -> int:
         unbounded = dataclasses.replace(rec, model_sigma_center_m=0.0, model_sigma_rotation_deg=0.0,
                                         centre_std_m=0.0, rotation_std_deg=0.0)  # fmt: skip
         row["passes_all_but_sigma"] = not acceptance(unbounded, rule, metric=metric, ground_z=ground_z)
-        if row["passes_all_but_sigma"] and rec.sigma_terms:
+        # the inflation fit and the depth-spread split are about the photo-by-photo σ: joint poses stay out
+        if row["passes_all_but_sigma"] and rec.sigma_terms and image_id not in jointly:
             candidates.append(row)
-        if rec.features == "aliked-lightglue" and rec.sigma_terms:
+        if rec.features == "aliked-lightglue" and rec.sigma_terms and image_id not in jointly:
             learned.append(row | {"status": rec.status, "reason": rec.failure_reason})
         if rec.status == "registered":
-            assert rec.tier == tier(rec, rule, metric=metric), image_id
+            # a joint pose's tier is the joint adjustment's (its own σ inflation, histscene.build.joint)
+            assert image_id in jointly or rec.tier == tier(rec, rule, metric=metric), image_id
             groups[rec.tier].append(row)
             counts[rec.tier] += 1
         else:
