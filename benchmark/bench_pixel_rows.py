@@ -37,41 +37,14 @@ def main() -> None:
     ap.add_argument("--min-images", type=int, help="the translator's min_images (a scene smaller than the preset)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
-    from baselines.registry import run_baseline
-    from histscene.evaluation import evaluate
     from histscene.layout import SceneLayout, write_json
 
     layout = SceneLayout.of(args.scene, args.root)
     rows = {}
     load0 = os.getloadavg()[0]
     for name in args.rows:
-        kw = {"preset": args.localiser}
-        if name.startswith("histrenerf"):
-            kw["cyclegan_preset"] = args.translator
-        elif not name.startswith("no_adaptation"):
-            kw["translator_preset"] = args.translator
-            if args.min_images is not None:
-                kw["translator_overrides"] = {"min_images": args.min_images}
-        if name.endswith("+inerf"):
-            kw["inerf_preset"] = args.inerf
-        t0 = time.perf_counter()
-        out = run_baseline(name, layout, **kw)
-        s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / name)["scenes"][layout.name]
-        meta = json.loads(out.read_text())["metadata"]
-        rows[name] = {
-            "wall_s": round(time.perf_counter() - t0, 1),
-            "queries": s["queries"],
-            "localised": s["localised"],
-            "mte_m": s["mte"],
-            "mae_deg": s["mae_deg"],
-            "ci95": {"mte_m": s["ci95"]["mte"], "mae_deg": s["ci95"]["mae_deg"]},
-            "recall_rotation": s["recall_rotation"],
-            "recall_translation": s["recall_translation"],
-            "truth": s["truth"],
-            "translator": meta.get("translator"),
-            "inerf": {k: v for k, v in meta.get("inerf", {}).items() if k != "per_query"} or None,
-            "inerf_seconds_per_query": [r.get("seconds") for r in meta.get("inerf", {}).get("per_query", {}).values()],
-        }
+        rows[name] = run_row(layout, name, localiser=args.localiser, translator=args.translator, inerf=args.inerf,
+                             min_images=args.min_images)  # fmt: skip
         print(name, rows[name], flush=True)
     gains = {n: paired_gain(layout.dir / "eval" / "no_adaptation", layout.dir / "eval" / n) for n in rows
              if "no_adaptation" in rows and n != "no_adaptation"}  # fmt: skip
@@ -85,6 +58,57 @@ def main() -> None:
     out = args.out or RESULTS / f"pixel_rows_{args.scene}.json"
     write_json(out, results)
     print(f"wrote {out}")
+
+
+def run_row(layout, name: str, *, localiser: str, translator: str, inerf: str = "cpu", min_images=None) -> dict:
+    """One row through ``baselines.registry.run_baseline`` and ``histscene.evaluation.evaluate`` (scores in
+    ``<scene>/eval/<row>/``): MTE (m), MAE (°), recalls, bootstrap intervals, the translator and iNeRF records."""
+    from baselines.registry import run_baseline
+    from histscene.evaluation import evaluate
+
+    kw = {"preset": localiser}
+    if name.startswith("histrenerf"):
+        kw["cyclegan_preset"] = translator
+    elif not name.startswith("no_adaptation"):
+        kw["translator_preset"] = translator
+        if min_images is not None:
+            kw["translator_overrides"] = {"min_images": min_images}
+    if name.endswith("+inerf"):
+        kw["inerf_preset"] = inerf
+    t0 = time.perf_counter()
+    out = run_baseline(name, layout, **kw)
+    s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / name)["scenes"][layout.name]
+    meta = json.loads(out.read_text())["metadata"]
+    return {
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "queries": s["queries"],
+        "localised": s["localised"],
+        "mte_m": s["mte"],
+        "mae_deg": s["mae_deg"],
+        "ci95": {"mte_m": s["ci95"]["mte"], "mae_deg": s["ci95"]["mae_deg"]},
+        "recall_rotation": s["recall_rotation"],
+        "recall_translation": s["recall_translation"],
+        "truth": s["truth"],
+        "translator": meta.get("translator"),
+        "token_cyclegan": meta.get("token_cyclegan"),
+        "localiser": {k: meta.get(k) for k in ("localiser_preset", "localiser_status", "lambda_m", "train_frames")},
+        "runtime_s_per_query": _runtimes(out),
+        "inerf": {k: v for k, v in meta.get("inerf", {}).items() if k != "per_query"} or None,
+        "inerf_seconds_per_query": [r.get("seconds") for r in meta.get("inerf", {}).get("per_query", {}).values()],
+    }
+
+
+def _runtimes(predictions: Path) -> dict | None:
+    """Median and max of the predictions' ``runtime_s`` (seconds per query)."""
+    import numpy as np
+
+    data = json.loads(Path(predictions).read_text())
+    items = data.get("predictions", [])
+    values = [p["runtime_s"] for p in (items.values() if isinstance(items, dict) else items)
+              if isinstance(p, dict) and isinstance(p.get("runtime_s"), int | float)]  # fmt: skip
+    if not values:
+        return None
+    return {"median": float(np.median(values)), "max": float(np.max(values)), "n": len(values)}
 
 
 def paired_gain(base_dir: Path, row_dir: Path, *, samples: int = 2000, seed: int = 0) -> dict:

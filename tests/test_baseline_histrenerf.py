@@ -79,6 +79,15 @@ def test_histrenerf_adapts_the_query_tokens_and_reuses_its_checkpoint(tiny_neura
     assert status.startswith("retrained") and "'xfeat'" in status and "'classical-patch'" in status
     assert load_checkpoint(path)[0].backbone == "classical-patch"
 
+    # the same image ids with other pixels (a re-rendered photo): its token grids' digest differs, so it retrains
+    ids = load_checkpoint(path)[0].image_ids
+    assert len(ids["tokens_sha256"]) == 16
+    _edit_checkpoint(path, image_ids={**ids, "tokens_sha256": "0" * 16})
+    fourth = load_predictions(run_baseline("histrenerf", tiny_neural, out=tmp_path / "e.json", **TINY))
+    status = fourth.metadata["token_cyclegan"]["status"]
+    assert status.startswith("retrained") and "other versions of these images" in status
+    assert load_checkpoint(path)[0].image_ids["tokens_sha256"] == ids["tokens_sha256"]
+
     # one made for another scene (a copied scene folder) is refused before anything runs
     _edit_checkpoint(path, scene="elsewhere")
     with pytest.raises(AdaptCheckpointMismatch, match="scene 'elsewhere', not 'demo-tiny'"):

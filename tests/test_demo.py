@@ -240,6 +240,29 @@ def test_crop_resize_and_border_update_the_intrinsics_exactly():
         assert not mask[:border].any() and not mask[:, :border].any()  # the paper is not the monument
 
 
+def test_historic_strength_scales_the_defects_and_keeps_the_geometry():
+    scene = build_scene(0)
+    preset = get_preset("tiny")
+    shot = next(s for s in plan_shots(scene, preset, 0) if s.role == "historic" and s.kind == "square")
+    full, k, _ = make_image(scene, shot, preset, 0)
+    assert np.array_equal(make_image(scene, shot, preset, 0, strength=1.0)[0], full)  # the default, bit for bit
+    h, w = full.shape[:2]
+    ref = cv2.cvtColor(render_view(scene, shot.pose, k, w, h, epoch="historic")["rgb"], cv2.COLOR_RGB2GRAY)
+    b = int(0.08 * max(h, w))  # inside the paper border
+    inner = (slice(b, h - b), slice(b, w - b))
+    ncc = {}
+    for strength in (0.0, 0.5, 1.0):
+        img, k_s, _ = make_image(scene, shot, preset, 0, strength=strength)
+        assert img.shape == full.shape and np.array_equal(k_s, k)  # same crop, border and intrinsics
+        ncc[strength] = _ncc(img[inner][..., 1].astype(np.float32), ref[inner].astype(np.float32))
+        if strength == 0.0:  # an ideal print: untoned grey
+            assert np.array_equal(img[inner][..., 0], img[inner][..., 2])
+    assert ncc[0.0] > ncc[0.5] > ncc[1.0], ncc
+    assert ncc[0.0] > ncc[1.0] + 0.03, ncc  # 0.80 against 0.73 when written (resampling caps both)
+    with pytest.raises(ValueError, match="strength must be in"):
+        make_image(scene, shot, preset, 0, strength=1.5)
+
+
 def test_distractors_do_not_see_the_landmark(tiny):
     _, _, truth, scene = tiny
     dis = truth[truth.kind == "distractor"]

@@ -5,16 +5,18 @@
 Reads the scene only through :mod:`histscene.data`: domain h is ``scene.historic_train`` (historic photos outside
 the test split), domain m is ``scene.targets`` (the selected contemporary targets). No test image and no pose is
 read. The checkpoint is reused when it was trained for the same scene, backbone (the one that ran, with its
-description), grid shape, config and images; a finished one is returned as is, an interrupted one resumed, one
-made with another backbone, grid, config or images retrained (the summary says why). One made for another scene
-(a copied scene folder) is an error, never overwritten.
+description), grid shape, config and images; a finished one is returned as is, an interrupted one resumed, one made
+with another backbone, grid, config or images (ids, or the token grids' SHA-256) retrained (the summary says why).
+One made for another scene (a copied scene folder) is an error, never overwritten.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import hashlib
 import logging
 import time
+
+import numpy as np
 
 from histscene.adapt.token_cyclegan import (
     TokenCycleGan,
@@ -22,6 +24,7 @@ from histscene.adapt.token_cyclegan import (
     get_preset,
     load_checkpoint,
     train_token_cyclegan,
+    trained_fields,
 )
 from histscene.errors import HistsceneError
 
@@ -50,11 +53,23 @@ def _stale(model: TokenCycleGan, cfg: TokenCycleGanConfig, backbone: str, descri
         return f"trained on tokens of another {backbone!r} configuration (weights or preprocessing)"
     if tuple(model.grid_shape) != tuple(shape):
         return f"trained on {tuple(model.grid_shape)} token grids, these are {tuple(shape)} (H, W, C)"
-    if dataclasses.asdict(model.config) != dataclasses.asdict(cfg):
+    if trained_fields(model.config) != trained_fields(cfg):
         return f"trained with other settings than preset {cfg.name!r}"
-    if model.image_ids != ids:
+    if any(model.image_ids.get(k) != ids[k] for k in ("historic", "targets")):
         return "trained on other historic-train or target images"
+    # the same ids with other pixels (a re-rendered or replaced photo); checkpoints older than this digest have
+    # none and are judged by their ids alone
+    if model.image_ids.get("tokens_sha256", ids["tokens_sha256"]) != ids["tokens_sha256"]:
+        return "trained on other versions of these images (their token grids differ)"
     return ""
+
+
+def _tokens_digest(*grids) -> str:
+    """SHA-256 (16 hex digits) of token grid arrays: what the model was trained on, pixel for pixel."""
+    h = hashlib.sha256()
+    for g in grids:
+        h.update(np.ascontiguousarray(g, np.float32).tobytes())
+    return h.hexdigest()[:16]
 
 
 def scene_token_cyclegan(
@@ -85,6 +100,7 @@ def scene_token_cyclegan(
     historic, info = token_grids(scene, scene.historic_train, backbone)
     targets, _ = token_grids(scene, scene.targets, backbone)
     token_s = time.perf_counter() - t0
+    ids["tokens_sha256"] = _tokens_digest(historic, targets)
     used, description = info["embedder_used"], json_roundtrip(info["description"])
     path = scene.layout.token_cyclegan_checkpoint(backbone, cfg.name)
     status = "trained"

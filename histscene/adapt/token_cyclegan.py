@@ -79,7 +79,9 @@ PRESETS: dict[str, TokenCycleGanConfig] = {
         log_every=10,
     ),  # fmt: skip
     # minutes on 2 CPU cores: width 128 / batch 8 measured > 9 s per step on the shared CPU (hours for a run);
-    # this scale is timed by benchmark/bench_token_cyclegan.py (docs/ADAPTATION.md)
+    # this scale is timed by benchmark/bench_token_cyclegan.py (docs/ADAPTATION.md). One thread: on a shared
+    # CPU torch's two threads spent ~8x the CPU time per step of one (waiting on each other), for these small
+    # convolutions
     "cpu": TokenCycleGanConfig(
         name="cpu",
         width=32,
@@ -88,6 +90,7 @@ PRESETS: dict[str, TokenCycleGanConfig] = {
         disc_layers=2,
         steps=1500,
         batch_size=4,
+        cpu_threads=1,
     ),  # fmt: skip
     # a GPU: wider, deeper and longer
     "full": TokenCycleGanConfig(
@@ -114,11 +117,19 @@ def get_preset(name: str) -> TokenCycleGanConfig:
     return dataclasses.replace(PRESETS[name])
 
 
+RUNTIME_FIELDS = frozenset(
+    {"name", "device", "cpu_threads", "save_every", "log_every"}
+)  # weights do not depend on them
+
+
+def trained_fields(cfg: TokenCycleGanConfig) -> dict:
+    """The config fields that change the trained weights (all but the name, device, threads and logging)."""
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
+
+
 def config_digest(cfg: TokenCycleGanConfig) -> str:
     """Hash of the fields that change the trained weights (not the name, device, threads or logging)."""
-    skip = {"name", "device", "cpu_threads", "save_every", "log_every"}
-    d = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
-    return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
+    return hashlib.sha256(json.dumps(trained_fields(cfg), sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
 class AdaptCheckpointMismatch(HistsceneError):
@@ -406,8 +417,9 @@ def train_token_cyclegan(
     mean, std = both.mean(0), np.maximum(both.std(0), 1e-6)
     if checkpoint is not None and Path(checkpoint).is_file():
         model, states = load_checkpoint(checkpoint, scene=scene, backbone=backbone, grid_shape=shape, device=dev)
-        if dataclasses.asdict(model.config) != dataclasses.asdict(config):
+        if trained_fields(model.config) != trained_fields(config):
             raise AdaptCheckpointMismatch(f"{checkpoint}: saved with another config; delete it or pass its config")
+        model.config = config  # the same training; this run's device, threads and logging
         log.info(f"token CycleGAN: resuming {checkpoint} at step {model.step}/{config.steps}")
     else:
         nets = _networks(config, shape[2], shape[:2])

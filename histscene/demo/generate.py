@@ -327,7 +327,7 @@ def _make_contemporary(scene, shot, preset, seed):
     return rgb, shot.k_render.copy(), out["landmark_mask"]
 
 
-def _make_historic(scene, shot, preset, seed):
+def _make_historic(scene, shot, preset, seed, strength: float = 1.0):
     w0, h0 = shot.size_render
     out = render_view(scene, shot.pose, shot.k_render, w0, h0, epoch="historic", texture_scale=preset.texture_scale)
     rng = np.random.default_rng([seed, 4, int(shot.image_id[-3:])])
@@ -341,7 +341,7 @@ def _make_historic(scene, shot, preset, seed):
     rgb = out["rgb"][y0:y1, x0:x1].astype(np.float32) / 255.0
     grey = rgb @ np.array([0.299, 0.587, 0.114], np.float32)  # orthochromatic-ish luminance
     grey = cv2.resize(grey, (w1, h1), interpolation=cv2.INTER_AREA)
-    img = historic_look(grey, rng, p)
+    img = historic_look(grey, rng, p, strength=strength)
     img, left, top = paper_border(img, rng, p)
     # intrinsics of the stored image: crop shifts the principal point, resize scales (corner convention), border
     sx, sy = w1 / wc, h1 / hc
@@ -358,8 +358,12 @@ def _make_historic(scene, shot, preset, seed):
 _MAKERS = {"contemporary": _make_contemporary, "historic": _make_historic}
 
 
-def make_image(scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int):
-    """Render and process one shot: (image uint8 (H, W, 3) RGB, K (3, 3) of the stored image, landmark mask (H, W))."""
+def make_image(scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int, *, strength: float = 1.0):
+    """Render and process one shot: (image uint8 (H, W, 3) RGB, K (3, 3) of the stored image, landmark mask (H, W)).
+
+    ``strength``: of a historic shot's photographic defects (histscene.demo.photo.historic_look; 1: as generated)."""
+    if shot.role == "historic":
+        return _make_historic(scene, shot, preset, seed, strength)
     return _MAKERS[shot.role](scene, shot, preset, seed)
 
 

@@ -60,32 +60,48 @@ def crop_box(rng: np.random.Generator, width: int, height: int, p: HistoricProce
     return l, t, width - r, height - b
 
 
-def historic_look(grey: np.ndarray, rng: np.random.Generator, p: HistoricProcess) -> np.ndarray:
+def _toward(value, identity, strength: float):
+    """``value`` moved towards ``identity`` (no effect) by ``1 - strength``; exactly ``value`` at strength 1."""
+    return value if strength == 1 else identity + strength * (value - identity)
+
+
+def historic_look(
+    grey: np.ndarray, rng: np.random.Generator, p: HistoricProcess, *, strength: float = 1.0
+) -> np.ndarray:
     """The old photographic process on an (H, W) float32 luminance in [0, 1] at the stored size.
 
     Returns an (H, W, 3) uint8 image (grey or sepia-toned), before the paper border.
+
+    ``strength`` (0..1) is how strongly the defects apply: each drawn value moves towards "no effect" (blur 0,
+    contrast and gamma 1, no lifted blacks, vignetting, grain, specks or scratches, no sepia tint) by this factor;
+    1 is the process as drawn, 0 an ideal monochrome print of the same view. Every random draw is the same at any
+    strength, so the paper border (and with it the intrinsics) is the same too.
     """
     h, w = grey.shape
+    s = float(strength)
+    if not 0 <= s <= 1:
+        raise ValueError(f"historic_look: strength must be in [0, 1], got {s}")
     img = grey
-    sigma = _u(rng, p.blur_sigma_px)
+    sigma = _toward(_u(rng, p.blur_sigma_px), 0.0, s)
     if sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
     # tone curve: gamma, low contrast about mid-grey, lifted blacks
-    img = np.clip(img, 0, 1) ** _u(rng, p.gamma)
-    img = 0.5 + _u(rng, p.contrast) * (img - 0.5)
-    bl = _u(rng, p.black_level)
+    img = np.clip(img, 0, 1) ** _toward(_u(rng, p.gamma), 1.0, s)
+    img = 0.5 + _toward(_u(rng, p.contrast), 1.0, s) * (img - 0.5)
+    bl = _toward(_u(rng, p.black_level), 0.0, s)
     img = bl + (1 - bl) * img
     # vignetting
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-    img = img * (1 - _u(rng, p.vignetting) * np.clip(r2 / 2, 0, 1))
+    img = img * (1 - _toward(_u(rng, p.vignetting), 0.0, s) * np.clip(r2 / 2, 0, 1))
     # grain: band-limited noise
     gs, gpx = _u(rng, p.grain_sigma), _u(rng, p.grain_px)
     if gs > 0:
         gh, gw = max(2, int(h / gpx)), max(2, int(w / gpx))
         g = cv2.resize(rng.standard_normal((gh, gw)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-        img = img + gs * g / max(float(g.std()), 1e-6)
-    # dust (bright or dark specks) and scratches
+        img = img + _toward(gs, 0.0, s) * g / max(float(g.std()), 1e-6)
+    # dust (bright or dark specks) and scratches, drawn on a copy that is blended in by the strength
+    clean, img = img, (img.copy() if s != 1 else img)
     for _ in range(int(rng.integers(p.dust[0], p.dust[1] + 1))):
         c = (int(rng.uniform(0, w)), int(rng.uniform(0, h)))
         val = float(rng.choice([0.05, 0.95]))
@@ -98,10 +114,10 @@ def historic_look(grey: np.ndarray, rng: np.random.Generator, p: HistoricProcess
         x = rng.uniform(0, w)
         pts = np.stack([x + np.cumsum(rng.normal(0, 1.5, 12)), np.linspace(rng.uniform(0, h / 2), h, 12)], 1)
         cv2.polylines(img, [pts.astype(np.int32)], False, float(rng.choice([0.1, 0.9])), 1, cv2.LINE_AA)
-    img = np.clip(img, 0, 1)
+    img = np.clip(_toward(img, clean, s), 0, 1)
     if rng.random() < p.sepia_probability:
         tone = np.array([1.07, 0.92, 0.72], np.float32) * np.float32(rng.uniform(0.95, 1.05))  # R, G, B gains
-        rgb = img[..., None] * tone
+        rgb = img[..., None] * _toward(tone, np.float32(1.0), s)
     else:
         rgb = np.repeat(img[..., None], 3, axis=2)
     return np.clip(rgb * 255 + 0.5, 0, 255).astype(np.uint8)
