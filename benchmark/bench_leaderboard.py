@@ -1,10 +1,10 @@
 """Publish the demo's leaderboard and Table 3 from a built demo scene, and keep their figures as results files.
 
     histscene build demo --root ROOT                       # or: python benchmark/bench_build.py --keep ROOT
-    python benchmark/bench_leaderboard.py --root ROOT
+    python benchmark/bench_leaderboard.py --root ROOT [--only sift_pnp retrieval no_adaptation histrenerf]
 
-runs ``histscene baseline publish demo --split test --out leaderboards`` (every classical baseline scored
-against the exact demo poses) and ``histscene table3 demo --out leaderboards``, then writes
+runs ``histscene baseline publish demo --split test --out leaderboards`` (every baseline the scene has the inputs
+for, or those of ``--only``, scored against the exact demo poses; the neural ones need ``histscene neural demo``) and ``histscene table3 demo --out leaderboards``, then writes
 benchmark/results/leaderboard_demo.json (per baseline: queries, localised, MTE in metres, MAE in degrees) and
 benchmark/results/table3_demo.json (Table 3's row: the diagnostics' means, modern vs historic). The README's
 measured figures are generated from these files by ``python tools/readme_figures.py``.
@@ -60,15 +60,19 @@ def main() -> None:
     ap.add_argument("--root", required=True, type=Path, help="parent folder of the built demo scene")
     ap.add_argument("--scene", default="demo")
     ap.add_argument("--out", type=Path, default=REPO / "leaderboards", help="leaderboard folder")
+    ap.add_argument("--only", nargs="+", metavar="NAME", help="these baselines only (publish --only)")
     args = ap.parse_args()
     root, split = str(args.root), "test"
     load_before = os.getloadavg()[0]  # as given: the summaries record the ground truth's path
-    publish_s = histscene("baseline", "publish", args.scene, "--root", root, "--split", split, "--out", str(args.out))
+    only = ["--only", *args.only] if args.only else []
+    publish_s = histscene(
+        "baseline", "publish", args.scene, "--root", root, "--split", split, "--out", str(args.out), *only
+    )
     histscene("table3", args.scene, "--root", root, "--out", str(args.out))
     from histscene.layout import SceneLayout
     from histscene.review.table3 import table3_rows
 
-    command = f"histscene baseline publish {args.scene} --split {split} --out leaderboards"
+    command = f"histscene baseline publish {args.scene} --split {split} --out leaderboards {' '.join(only)}".strip()
     board = {
         "command": command,
         "scene": args.scene,

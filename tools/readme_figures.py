@@ -225,7 +225,7 @@ def leaderboard(results: Path) -> str:
     n = "/".join(str(q) for q in sorted(queries))
     return (
         f"**Leaderboard** (`leaderboards/`, regenerated with `python benchmark/bench_leaderboard.py --root ROOT` on a "
-        f"built demo, which runs `{b['command']}`; `leaderboard_demo.json`): the classical baselines on the demo's "
+        f"built demo, which runs `{b['command']}`; `leaderboard_demo.json`): the baselines on the demo's "
         f"test split ({n} queries) scored against the *exact* demo poses (`gt/test-exact.json`, written by the "
         "audit):\n"
         "\n| method | demo MTE (m) | demo MAE (°) | demo coverage (%) |\n|---|---:|---:|---:|\n"
@@ -328,7 +328,57 @@ synthetic blocks scene an earlier `{syn["preset"]}` preset reached {syn["heldout
 """
 
 
-BLOCKS = (build_demo, real_photographs, leaderboard, table3, validation_trust, target_filter, evaluator, neural)
+def _ci(ci: list[float], digits: int) -> str:
+    return f"[{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+
+
+def _gain(g: dict) -> str:
+    inside = "outside" if g["interval_excludes_0"] else "includes 0"
+    return (
+        f"{100 * g['gain']:+.1f} % (95 % interval {100 * g['ci95'][0]:+.0f} to {100 * g['ci95'][1]:+.0f} %, {inside})"
+    )
+
+
+def reference_method(results: Path) -> str:
+    """No adaptation and HistReNeRF on the default demo, and as the historic degradation grows
+    (histrenerf_demo_cpu.json from bench_pixel_rows.py, degradation_demo_cpu.json from bench_degradation.py)."""
+    d = _load(results, "histrenerf_demo_cpu.json")
+    deg = _load(results, "degradation_demo_cpu.json")
+    na, hr = d["rows"]["no_adaptation"], d["rows"]["histrenerf"]
+    g = d["gain_over_no_adaptation"]["histrenerf"]
+    tc = hr["token_cyclegan"]
+    rows = []
+    for s, v in sorted(deg["strengths"].items(), key=lambda kv: float(kv[0])):
+        a, b, gg = v["rows"]["no_adaptation"], v["rows"]["histrenerf"], v["histrenerf_gain_over_no_adaptation"]
+        rows.append(
+            f"| {float(s):g} | {a['mte_m']:.2f} / {a['mae_deg']:.1f} | {b['mte_m']:.2f} / {b['mae_deg']:.1f} | "
+            f"{100 * gg['mte']['gain']:+.1f} / {100 * gg['mae']['gain']:+.1f} |"
+        )
+    rt = max(na["runtime_s_per_query"]["median"], hr["runtime_s_per_query"]["median"])
+    return (
+        "**Reference method** (`python benchmark/bench_pixel_rows.py --scene demo --rows no_adaptation histrenerf "
+        "--localiser cpu --translator cpu`, `histrenerf_demo_cpu.json`, [docs/ADAPTATION.md](docs/ADAPTATION.md)): "
+        f"on the default demo's {na['queries']} test queries, scored against the exact truth, with the IFFNeRF-style "
+        f"localiser (`cpu`) on the offline `classical-patch` tokens (DINOv2's weights cannot be downloaded here). No "
+        f"adaptation: MTE {na['mte_m']:.2f} m {_ci(na['ci95']['mte_m'], 2)}, MAE {na['mae_deg']:.1f}° "
+        f"{_ci(na['ci95']['mae_deg'], 1)}. HistReNeRF (the token CycleGAN `{tc['preset']}`, trained on "
+        f"{tc['historic_train_images']} historic-train against {tc['target_images']} target grids): MTE "
+        f"{hr['mte_m']:.2f} m {_ci(hr['ci95']['mte_m'], 2)}, MAE {hr['mae_deg']:.1f}° {_ci(hr['ci95']['mae_deg'], 1)}. "
+        f"Its gain over no adaptation, paired over the {g['queries_both_localised']} queries both localised: MTE "
+        f"{_gain(g['mte'])}, MAE {_gain(g['mae'])} (target: 16 % on both). Localisation takes {rt:.2f} s per query "
+        "(median).\n\n"
+        "The same two rows with the historic photos' photographic defects scaled (`python "
+        "benchmark/bench_degradation.py`, `degradation_demo_cpu.json`; 0: an ideal monochrome print of the same view, "
+        "1: the demo as generated; one localiser for all, the token CycleGAN trained per strength):\n"
+        "\n| strength | no adaptation MTE (m) / MAE (°) | HistReNeRF MTE (m) / MAE (°) | gain MTE / MAE (%) |\n"
+        "|---|---:|---:|---:|\n" + "\n".join(rows) + "\n"
+    )
+
+
+BLOCKS = (
+    build_demo, real_photographs, leaderboard, table3, validation_trust, target_filter, evaluator, neural,
+    reference_method,
+)  # fmt: skip
 
 
 def measured_section(results: Path = RESULTS) -> str:

@@ -26,6 +26,11 @@ class LocaliserConfig:
     hidden: int = 256  # width of the ray MLP's hidden layers
     width: int = 384  # d: ray features, projected tokens and attention width (DINOv2 ViT-S/14: 384)
     token_pos_freqs: int = 4  # frequencies of the 2-D token-position code added to the queries (grid in [-1, 1])
+    # tokens standardised per channel (mean / std of the training frames' tokens, kept in the checkpoint) before
+    # W_q: backbones' token scales differ (the classical patch descriptor's unit-norm 256-d patches are ~0.06 per
+    # channel, DINOv2's layer-normed tokens ~1), and unscaled small tokens left the queries to the position code,
+    # so the scores ignored the image (docs/NEURAL.md); False: the raw tokens, as the paper
+    standardise_tokens: bool = True
     # --- target (paper Eq. 5-6): s~ = 1 - tanh(delta / lambda), normalised to sum K
     lambda_m: float | None = None  # lambda in scene metres; None: lambda_fraction x the cache points' box side
     lambda_fraction: float = 0.1  # IFFNeRF's lambda = 1 scene unit on scenes ~3 units wide; scaled to metres

@@ -1,9 +1,9 @@
 """Ray-query cross-attention (paper Sec. 3.1, Eq. 3-4): image tokens query the candidate rays.
 
-One head. Queries ``Q = W_q F_q + P`` from the K image tokens (any backbone's width C) plus a 2-D token
-position code ``P``; keys ``K_r = W_k psi_r(R)`` from the N ray features; ``A = softmax_N(Q K_r^T / sqrt d)``
-(each patch distributes one unit of attention over the rays) and the ray score ``s_j = sum_k A_kj``
-(so ``sum_j s_j = K``).
+One head. Queries ``Q = W_q F_q + P`` from the K image tokens (any backbone's width C; standardised per channel with
+the training tokens' statistics unless ``standardise_tokens`` is off) plus a 2-D token position code ``P``; keys
+``K_r = W_k psi_r(R)`` from the N ray features; ``A = softmax_N(Q K_r^T / sqrt d)`` (each patch distributes one unit
+of attention over the rays) and the ray score ``s_j = sum_k A_kj`` (so ``sum_j s_j = K``).
 """
 
 from __future__ import annotations
@@ -37,6 +37,10 @@ class Localiser(nn.Module):
         self.rays = RayEncoder(origin_freqs=cfg.origin_freqs, direction_freqs=cfg.direction_freqs,
                                colour_freqs=cfg.colour_freqs, hidden=cfg.hidden, width=cfg.width, centre=centre,
                                half=half)  # fmt: skip
+        self.standardise = cfg.standardise_tokens
+        # per-channel statistics of the training tokens (set by training; identity until then)
+        self.register_buffer("token_mean", torch.zeros(self.token_dim))
+        self.register_buffer("token_std", torch.ones(self.token_dim))
         self.query = nn.Linear(self.token_dim, cfg.width)
         self.position = nn.Linear(encoding_width(2, cfg.token_pos_freqs), cfg.width)
         self.key = nn.Linear(cfg.width, cfg.width)
@@ -53,6 +57,8 @@ class Localiser(nn.Module):
                 "localiser was trained with)"
             )
         b, h, w, c = tokens.shape
+        if self.standardise:
+            tokens = (tokens - self.token_mean) / self.token_std
         pos = positional_encoding(token_grid_positions(h, w, tokens.device), self.pos_freqs)
         return self.query(tokens.reshape(b, h * w, c)) + self.position(pos)[None]
 

@@ -85,6 +85,10 @@ def train_localiser(
     lo, hi = cache.points.min(0), cache.points.max(0)
     centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-3)
     model = Localiser(cfg, token_dim=tokens.shape[-1], centre=torch.as_tensor(centre), half=torch.as_tensor(half))
+    if cfg.standardise_tokens:
+        flat = tokens.reshape(-1, tokens.shape[-1]).astype(np.float64)
+        model.token_mean.copy_(torch.as_tensor(flat.mean(0), dtype=torch.float32))
+        model.token_std.copy_(torch.as_tensor(np.maximum(flat.std(0), 1e-6), dtype=torch.float32))
     model.to(dev)
     lam = scene_lambda(cfg, cache.points)
     o_all = torch.as_tensor(cache.origins, dtype=torch.float32)
@@ -142,7 +146,10 @@ def load_localiser(path, device: str | None = None) -> tuple[TrainedLocaliser, d
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
         raise HistsceneError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
     cfg = LocaliserConfig(**{**blob["config"], "device": device})
-    sd = blob["state_dict"]
+    sd = dict(blob["state_dict"])
+    # checkpoints from before token standardisation: identity statistics (what they were trained with)
+    sd.setdefault("token_mean", torch.zeros(int(blob["token_dim"])))
+    sd.setdefault("token_std", torch.ones(int(blob["token_dim"])))
     model = Localiser(cfg, token_dim=blob["token_dim"], centre=sd["rays.box_centre"], half=sd["rays.box_half"])
     model.load_state_dict(sd)
     model.to(_pick_device(cfg)).eval()
