@@ -4,7 +4,8 @@
     python benchmark/bench_leaderboard.py --root ROOT [--only sift_pnp retrieval no_adaptation histrenerf]
 
 runs ``histscene baseline publish demo --split test --out leaderboards`` (every baseline the scene has the inputs
-for, or those of ``--only``, scored against the exact demo poses; the neural ones need ``histscene neural demo``) and ``histscene table3 demo --out leaderboards``, then writes
+for, or those of ``--only``, scored against the exact demo poses; the neural ones need ``histscene neural demo``)
+and ``histscene table3 demo --out leaderboards``, then writes
 benchmark/results/leaderboard_demo.json (per baseline: queries, localised, MTE in metres, MAE in degrees) and
 benchmark/results/table3_demo.json (Table 3's row: the diagnostics' means, modern vs historic). The README's
 measured figures are generated from these files by ``python tools/readme_figures.py``.

@@ -166,9 +166,20 @@ def real_photographs(results: Path) -> str:
     d_reg, d_n, d_rot = dsl["register"]["registered"], dsl["register"]["historic"], dsl["audit_vs_truth"]["errors_enu"]
     none = "No archival photo registers" if reg == 0 else f"{reg} of the {n_hist} archival photos register"
     dsl_false = dsl["audit_vs_truth"]["false_registrations"]["count"]
+    joint = default.get("joint")
+    registered, overlay, jointly = dr["registered"], dr["registered_with_overlay"], ""
+    if joint:  # joint registration on: the published table's figures
+        registered, overlay = joint["registered_in_all"], joint["registered_with_overlay"]
+        n_joint = joint["registered_by_reached"].get("jointly", 0)
+        all_tiers = ", ".join(f"{n} {t}" for t, n in sorted(joint["registered_by_tier"].items()))
+        sizes = "/".join(str(len(m["photos"])) for m in joint["sub_models"] if m.get("attached"))
+        jointly = (
+            f", and {n_joint} more jointly (one adjustment of a historic sub-model of {sizes} photos with the street "
+            f"model, {joint['seconds']:.0f} s); in all {all_tiers}"
+        )
     test = len(default.get("split", {}).get("test") or [])
     review = (
-        f"the automatic pre-screen of the review page rejects all {dr['registered']} against the sparse render, so "
+        f"the automatic pre-screen of the review page rejects all {registered} against the sparse render, so "
         "the test split waits for a person's review (`histscene review`)"
         if test == 0
         else f"{test} of them are in the test split after review"
@@ -190,15 +201,16 @@ model, GPS residual median \
 (target 10;
   `build_local_montbenon-default.json`), {dm["registered"]}/{dm["images"]} frames in the model (byte-identical \
 copies dropped at ingest), GPS
-  residual median {fresh["alignment_enu"]["residual_horizontal_m"]["median"]:.1f} m. With the current acceptance \
-rule (`registration_learned_montbenon-default.json`,
-  `python benchmark/bench_learned.py`) {dr["registered"]}/{dr["historic"]} archival photos register, {tiers} \
+  residual median {fresh["alignment_enu"]["residual_horizontal_m"]["median"]:.1f} m. With the current defaults \
+(`registration_learned_montbenon-default.json`,
+  `python benchmark/bench_learned.py`) {registered}/{dr["historic"]} archival photos register. \
+{dr["registered"]} alone, {tiers} \
 (centre σ within the model
   median {dr["model_sigma_center_m_registered"]["median"]:.1f} m, depth spread \
-{100 * dr["depth_spread_registered"]["min"]:.0f}–{100 * dr["depth_spread_registered"]["max"]:.0f} %), \
-{dr["registered_with_overlay"]} with an overlay on the review page; \
+{100 * dr["depth_spread_registered"]["min"]:.0f}–{100 * dr["depth_spread_registered"]["max"]:.0f} %; \
 {dr["photos_with_30_or_more_inliers"]} reach ≥ 30 PnP
-  inliers; {dr["seconds_per_photo_median"]:.1f} s per photo (median). {review[0].upper() + review[1:]}.
+  inliers; {dr["seconds_per_photo_median"]:.1f} s per photo, median){jointly}. {overlay} with an overlay on the review \
+page. {review[0].upper() + review[1:]}.
 
 On the demo, `--features sift+aliked-lightglue` registers {d_reg}/{d_n} historic photos ({ds["registered"]} by SIFT \
 as without learned features, {d_reg - ds["registered"]} of the {via_learned} left to the learned features), \
