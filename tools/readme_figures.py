@@ -345,7 +345,7 @@ def _ci(ci: list[float], digits: int) -> str:
 
 
 def _gain(g: dict) -> str:
-    inside = "outside" if g["interval_excludes_0"] else "includes 0"
+    inside = "excludes 0" if g["interval_excludes_0"] else "includes 0"
     return (
         f"{100 * g['gain']:+.1f} % (95 % interval {100 * g['ci95'][0]:+.0f} to {100 * g['ci95'][1]:+.0f} %, {inside})"
     )
@@ -377,8 +377,9 @@ def reference_method(results: Path) -> str:
         f"{tc['historic_train_images']} historic-train against {tc['target_images']} target grids): MTE "
         f"{hr['mte_m']:.2f} m {_ci(hr['ci95']['mte_m'], 2)}, MAE {hr['mae_deg']:.1f}° {_ci(hr['ci95']['mae_deg'], 1)}. "
         f"Its gain over no adaptation, paired over the {g['queries_both_localised']} queries both localised: MTE "
-        f"{_gain(g['mte'])}, MAE {_gain(g['mae'])} (target: 16 % on both). Localisation takes {rt:.2f} s per query "
-        "(median).\n\n"
+        f"{_gain(g['mte'])}, MAE {_gain(g['mae'])} (target: 16 % on both; a negative gain is a loss). Localisation "
+        f"takes {rt:.2f} s per query (median). What limits both rows is the localiser on these tokens, not the "
+        "adaptation (docs/ADAPTATION.md).\n\n"
         "The same two rows with the historic photos' photographic defects scaled (`python "
         "benchmark/bench_degradation.py`, `degradation_demo_cpu.json`; 0: an ideal monochrome print of the same view, "
         "1: the demo as generated; one localiser for all, the token CycleGAN trained per strength):\n"
