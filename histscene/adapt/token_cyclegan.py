@@ -117,9 +117,8 @@ def get_preset(name: str) -> TokenCycleGanConfig:
     return dataclasses.replace(PRESETS[name])
 
 
-RUNTIME_FIELDS = frozenset(
-    {"name", "device", "cpu_threads", "save_every", "log_every"}
-)  # weights do not depend on them
+# the fields the trained weights do not depend on
+RUNTIME_FIELDS = frozenset({"name", "device", "cpu_threads", "save_every", "log_every"})
 
 
 def trained_fields(cfg: TokenCycleGanConfig) -> dict:
