@@ -54,15 +54,9 @@ def _historic_shots(layout):
 
 
 def _jpeg(world, shot, preset, seed, strength: float) -> bytes:
-    import cv2
+    from histscene.demo.generate import encode_shot
 
-    from histscene.demo.generate import make_image
-
-    img, _, _ = make_image(world, shot, preset, seed, strength=strength)
-    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, preset.jpeg_quality])
-    if not ok:
-        raise RuntimeError(f"JPEG encoding of {shot.image_id} failed")
-    return buf.tobytes()
+    return encode_shot(world, shot, preset, seed, strength=strength)[0]
 
 
 def _historic_paths(layout) -> dict[str, Path]:

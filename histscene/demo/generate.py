@@ -367,9 +367,11 @@ def make_image(scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int, *, s
     return _MAKERS[shot.role](scene, shot, preset, seed)
 
 
-def _encoded(scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int) -> tuple[bytes, np.ndarray, float, tuple]:
-    """(JPEG bytes, K of the stored image, landmark fraction, (height, width)) of one shot."""
-    img, k, mask = make_image(scene, shot, preset, seed)
+def encode_shot(
+    scene: DemoScene, shot: Shot, preset: DemoPreset, seed: int, *, strength: float = 1.0
+) -> tuple[bytes, np.ndarray, float, tuple]:
+    """(JPEG bytes, K of the stored image, landmark fraction, (height, width)) of one shot (strength: make_image)."""
+    img, k, mask = make_image(scene, shot, preset, seed, strength=strength)
     ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, preset.jpeg_quality])
     if not ok:
         raise RuntimeError(f"demo: JPEG encoding of {shot.image_id} failed")
@@ -382,16 +384,16 @@ _WORKER_SCENE: dict[int, DemoScene] = {}  # per worker process: the scene of its
 def _encoded_in_worker(shot: Shot, preset: DemoPreset, seed: int):
     if seed not in _WORKER_SCENE:
         _WORKER_SCENE[seed] = build_scene(seed)
-    return _encoded(_WORKER_SCENE[seed], shot, preset, seed)
+    return encode_shot(_WORKER_SCENE[seed], shot, preset, seed)
 
 
 def render_shots(scene: DemoScene, shots: list[Shot], preset: DemoPreset, seed: int, *, workers: int = 1):
-    """``_encoded`` of every shot, in order, in ``workers`` processes (each builds the scene from the seed).
+    """``encode_shot`` of every shot, in order, in ``workers`` processes (each builds the scene from the seed).
 
     Every shot draws from its own seeded generator, so the bytes do not depend on the worker count.
     """
     if workers <= 1 or len(shots) < 2:
-        yield from (_encoded(scene, shot, preset, seed) for shot in shots)
+        yield from (encode_shot(scene, shot, preset, seed) for shot in shots)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
