@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from histscene.errors import HistsceneError
 from histscene.geometry import Pose, rotation_angle_deg
-from histscene.localise.inerf import apply_twist, get_preset, refine, se3_exp
+from histscene.localise.inerf import apply_twist, check_start, get_preset, refine, se3_exp
 
 
 def _left_jacobian(omega):
@@ -92,6 +92,18 @@ def test_inerf_recovers_a_small_perturbation(tiny_neural):
     assert rec["moved_m"] > 0 and rec["moved_deg"] > 0
     # the pose error falls substantially: rotation to under half its start, the centre closer than at the start
     assert err_deg < 0.5 * err0_deg and err_m < 0.8 * err0_m, (err_m, err_deg)
+
+
+def test_start_check_is_isotropic_in_the_box_s_largest_side():
+    # a landmark box 30 x 12 x 20 m: cameras stand 50 m off it along its thin axis (y), which the check accepts
+    lo, hi = np.array([-15.0, -6.0, 0.0]), np.array([15.0, 6.0, 20.0])
+    check_start(Pose.from_centre(np.eye(3), np.array([0.0, -50.0, 1.6])), lo, hi, 3.0)
+    check_start(Pose.from_centre(np.eye(3), np.array([0.0, 0.0, 5.0])), lo, hi, 3.0)  # inside
+    # 96 m from the box (> 3 x 30 m): refused, with the distance and the bound in the message
+    with pytest.raises(HistsceneError, match=r"96.0 m outside the scene box .* \(90.0 m\)"):
+        check_start(Pose.from_centre(np.eye(3), np.array([0.0, -102.0, 1.6])), lo, hi, 3.0)
+    with pytest.raises(HistsceneError, match="outside the scene box"):
+        check_start(Pose.from_centre(np.eye(3), np.array([np.nan, 0.0, 0.0])), lo, hi, 3.0)
 
 
 @pytest.mark.slow

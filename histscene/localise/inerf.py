@@ -47,7 +47,9 @@ class InerfConfig:
     sift_features: int = 500  # SIFT keypoints detected on the resized grey query
     dilate_px: int = 5  # half-width (px, resized image) of the square that dilates each keypoint
     min_mask_pixels: int = 64  # fewer masked pixels: sample the whole image instead
-    box_margin: float = 1.0  # a start centre may lie this many box sizes outside the TensoRF box, no more
+    # a start centre may lie this many times the TensoRF box's largest side away from the box, no more (the box
+    # holds the landmark, the cameras stand around it: on the default demo ~35-60 m from a 31 m box)
+    box_margin: float = 3.0
     seed: int = 0  # seeds the pixel draws
     cpu_threads: int | None = 1  # torch intra-op threads while refining on the CPU (two were far slower on a
     # loaded 2-core machine, benchmark/bench_pixel.py); None: torch's default
@@ -163,15 +165,19 @@ class InerfResult:
 
 
 def check_start(pose: Pose, box_min: np.ndarray, box_max: np.ndarray, margin: float) -> None:
-    """HistsceneError when the start centre lies more than ``margin`` box sizes outside the scene box."""
+    """HistsceneError when the start centre lies farther from the scene box than ``margin`` x its largest side.
+
+    The distance is the Euclidean one from the centre to the box (0 inside); the bound is isotropic because the
+    box is the landmark's, not the cameras' (a box thin along one axis must not refuse cameras standing off it)."""
     lo, hi = np.asarray(box_min, float), np.asarray(box_max, float)
-    size = hi - lo
+    side = float(np.max(hi - lo))
     c = np.asarray(pose.centre, float)
-    if not (np.all(np.isfinite(c)) and np.all(c >= lo - margin * size) and np.all(c <= hi + margin * size)):
+    gap = float(np.linalg.norm(np.maximum(np.maximum(lo - c, c - hi), 0.0))) if np.all(np.isfinite(c)) else np.inf
+    if gap > margin * side:
         raise HistsceneError(
-            f"iNeRF start pose: camera centre {np.round(c, 2).tolist()} (ENU m) lies outside the scene box "
-            f"{np.round(lo, 2).tolist()} .. {np.round(hi, 2).tolist()} grown by {margin} box size(s) per side; "
-            "refine only an estimate near the scene"
+            f"iNeRF start pose: camera centre {np.round(c, 2).tolist()} (ENU m) lies {gap:.1f} m outside the scene box "
+            f"{np.round(lo, 2).tolist()} .. {np.round(hi, 2).tolist()}, more than {margin} x its largest side "
+            f"({margin * side:.1f} m); refine only an estimate near the scene"
         )
 
 
