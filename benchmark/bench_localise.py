@@ -12,7 +12,8 @@ The rotation assumes no roll and the scene centred in view (histscene.localise.p
 - ``no_roll_from_true_axis_deg``: the same with the training cameras' down vector (what the solver uses);
 - ``oracle_*``: the pose from the *target* scores of the true centre (a perfect scorer): the centre error
   and the optical-axis error of the mean ray (the "centred in view" assumption), and its rotation error.
-Writes ``benchmark/results/localise_<scene>_<preset>_<backbone>.json``.
+``--query-context layout`` trains with the layout context on every query (histscene.localise.config). Writes
+``benchmark/results/localise_<scene>_<preset>_<backbone>[_layout<g>].json``.
 
     nice -n 10 python benchmark/bench_localise.py --scene demo --root /tmp/hs-neural-build --preset cpu
 """
@@ -127,6 +128,8 @@ def main() -> None:
     ap.add_argument("--neural-preset", default="cpu", help="neural preset, when the scene has no ray cache yet")
     ap.add_argument("--backbone", default="classical-patch", help="patch backbone (histscene.features registry)")
     ap.add_argument("--steps", type=int, help="override the preset's step count")
+    ap.add_argument("--query-context", help="override the preset's query_context (none, layout)")
+    ap.add_argument("--context-grid", type=int, help="override the preset's context_grid (with layout)")
     ap.add_argument("--threads", type=int, help="torch CPU threads (1 on a machine shared with other jobs)")
     ap.add_argument("--device", help="torch device (default: CUDA when available)")
     args = ap.parse_args()
@@ -137,6 +140,12 @@ def main() -> None:
     cfg = dataclasses.replace(get_preset(args.preset), name=f"{args.preset}-bench-holdout8", device=args.device)
     if args.steps:
         cfg = dataclasses.replace(cfg, steps=args.steps)
+    if args.query_context:
+        cfg = dataclasses.replace(cfg, query_context=args.query_context)
+    if args.context_grid:
+        cfg = dataclasses.replace(cfg, context_grid=args.context_grid)
+    if cfg.query_context != "none":  # its own checkpoint, beside the plain one
+        cfg = dataclasses.replace(cfg, name=f"{cfg.name}-{cfg.query_context}{cfg.context_grid}")
     posed = sorted((f for f in scene.contemporary if f.cam_from_world is not None), key=lambda f: f.image_id)
     held = posed[7::8]
     train = [f for f in posed if f not in held]
@@ -167,6 +176,7 @@ def main() -> None:
         "train_wall_seconds_incl_tokens": train_wall,
         "loss_first": summary["loss_first"],
         "loss_last": summary["loss_last"],
+        "loss_over_uniform_last": summary["loss_over_uniform_last"],  # 1: the scores ignore the image
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.get_num_threads()} thread(s), "
         f"load average {load_start:.1f} at the start and {os.getloadavg()[0]:.1f} at the end",
         "heldout_contemporary_vs_sfm_pose": contemporary,
@@ -174,7 +184,8 @@ def main() -> None:
         "frame": "scene ENU metres; rotations cam_from_world; errors: centre distance (m), geodesic angle (deg)",
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"localise_{args.scene}_{args.preset}_{args.backbone}.json"
+    context = "" if cfg.query_context == "none" else f"_{cfg.query_context}{cfg.context_grid}"
+    path = RESULTS / f"localise_{args.scene}_{args.preset}_{args.backbone}{context}.json"
     write_json(path, out)
     short = {k: v for k, v in out.items() if k not in ("config", "heldout_contemporary_vs_sfm_pose",
                                                         "historic_test_vs_exact_truth")}  # fmt: skip

@@ -177,3 +177,42 @@ def test_smoke_tiny_preset_shapes_loss_falls_and_checkpoint_roundtrip(tmp_path):
     short = dataclasses.replace(cfg, steps=3)
     once, twice = (train_localiser(tokens, centres, cache, short, down=DOWN) for _ in range(2))
     assert all(torch.equal(p, q) for p, q in zip(once.model.parameters(), twice.model.parameters(), strict=True))
+
+
+def test_layout_query_context_sees_the_whole_image_and_roundtrips(tmp_path):
+    from histscene.errors import HistsceneError
+
+    cache = _analytic_cache(num_points=40)
+    cams = synthetic.cameras(6, 64, 48)
+    rng = np.random.default_rng(1)
+    tokens = rng.normal(size=(len(cams), 4, 4, 12)).astype(np.float32)
+    centres = np.array([p.centre for _, p, _ in cams])
+    base = dataclasses.replace(get_preset("tiny"), steps=60, images_per_step=6, rays_per_step=None, lr=1e-2,
+                               lr_final_ratio=1.0, device="cpu")  # fmt: skip
+    cfg = dataclasses.replace(base, query_context="layout", context_grid=2)
+    # the option changes the weights' digest; "none" keeps the digest checkpoints had before the option existed
+    # (the cpu preset's, as recorded in checkpoints trained then)
+    assert cfg.digest() != base.digest() and get_preset("cpu").digest() == "506d7a320047"
+    trained = train_localiser(tokens, centres, cache, cfg, down=DOWN, log_every=1)
+    losses = [h["loss"] for h in trained.history]
+    assert np.mean(losses[-10:]) < 0.7 * np.mean(losses[:5])
+    # below the loss of a scorer that ignores the image (every ray K / N), logged beside the loss
+    assert np.mean(losses[-10:]) < 0.5 * np.mean([h["uniform_loss"] for h in trained.history[-10:]])
+    # a change in one corner token moves the query of the opposite corner (plain queries are per-token)
+    t = torch.as_tensor(tokens[:1])
+    changed = t.clone()
+    changed[0, 0, 0] += 5.0
+    with torch.no_grad():
+        q0, q1 = trained.model.queries(t)[0, -1], trained.model.queries(changed)[0, -1]
+        plain = Localiser(base, token_dim=12, centre=torch.zeros(3), half=torch.ones(3))
+        p0, p1 = plain.queries(t)[0, -1], plain.queries(changed)[0, -1]
+    assert not torch.allclose(q0, q1) and torch.allclose(p0, p1)
+    path = tmp_path / "loc.pt"
+    save_localiser(path, trained)
+    again, _ = load_localiser(path, "cpu")
+    assert again.cfg.query_context == "layout"
+    assert np.allclose(
+        RayScorer(trained, cache).scores(tokens[0]), RayScorer(again, cache).scores(tokens[0]), atol=1e-6
+    )
+    with pytest.raises(HistsceneError, match="query_context 'global'; known: none, layout"):
+        dataclasses.replace(base, query_context="global")

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 from histscene.errors import HistsceneError
 
+QUERY_CONTEXTS = ("none", "layout")  # LocaliserConfig.query_context
+
 
 @dataclass(kw_only=True)
 class LocaliserConfig:
@@ -31,6 +33,12 @@ class LocaliserConfig:
     # channel, DINOv2's layer-normed tokens ~1), and unscaled small tokens left the queries to the position code,
     # so the scores ignored the image (docs/NEURAL.md); False: the raw tokens, as the paper
     standardise_tokens: bool = True
+    # image context added to every query (QUERY_CONTEXTS): "none" is the paper's (DINOv2's last-layer tokens carry
+    # the whole image through self-attention); "layout": the standardised tokens average-pooled to a
+    # ``context_grid`` x ``context_grid`` grid, flattened, MLP (``hidden``) -> d, for backbones whose tokens are
+    # local descriptors and so cannot tell where the camera stands (docs/NEURAL.md "Query context")
+    query_context: str = "none"
+    context_grid: int = 4
     # --- target (paper Eq. 5-6): s~ = 1 - tanh(delta / lambda), normalised to sum K
     lambda_m: float | None = None  # lambda in scene metres; None: lambda_fraction x the cache points' box side
     lambda_fraction: float = 0.1  # IFFNeRF's lambda = 1 scene unit on scenes ~3 units wide; scaled to metres
@@ -47,10 +55,22 @@ class LocaliserConfig:
     seed: int = 0  # seeds the initialisation, the image and ray draws
     device: str | None = None  # torch device; None: CUDA when available, else the CPU
 
+    def __post_init__(self):
+        if self.query_context not in QUERY_CONTEXTS:
+            raise HistsceneError(
+                f"localiser preset {self.name!r}: query_context {self.query_context!r}; "
+                f"known: {', '.join(QUERY_CONTEXTS)}"
+            )
+        if self.context_grid < 1:
+            raise HistsceneError(f"localiser preset {self.name!r}: context_grid must be >= 1, got {self.context_grid}")
+
     def digest(self) -> str:
         """Hash of the fields that change the trained weights (not the pose-recovery or inference fields)."""
         skip = {"name", "top_k", "inference_rays", "device"}
         d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+        if d["query_context"] == "none":  # checkpoints from before the option keep their digest
+            d.pop("query_context")
+            d.pop("context_grid")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -42,6 +42,7 @@ class InerfConfig:
     decay: float = 0.8  # learning-rate factor every ``decay_every`` steps (METHOD.md: x0.8 per 100)
     decay_every: int = 100  # steps between decays
     rays_per_step: int = 1024  # pixels rendered per step
+    samples_per_ray: int | None = None  # volume samples per rendered pixel; None: the neural scene's own number
     eval_pixels: int = 4096  # pixels of the fixed draw that measures the loss before and after
     max_side: int = 320  # the query is resized so its longer side has this many px (K scaled with it)
     sift_features: int = 500  # SIFT keypoints detected on the resized grey query
@@ -63,7 +64,10 @@ class InerfConfig:
 PRESETS: dict[str, InerfConfig] = {
     "tiny": InerfConfig(name="tiny", steps=100, decay_every=40, rays_per_step=256, eval_pixels=1024, max_side=96,
                         sift_features=200, dilate_px=3),  # tests: seconds on one core
-    "cpu": InerfConfig(name="cpu", steps=300, rays_per_step=512, eval_pixels=2048, max_side=160),
+    # <= 10 s per query on one core of this CPU (benchmark/bench_pixel.py --inerf SCENE): 300 steps x 512 pixels
+    # x the demo TensoRF's 128 samples took 0.3 CPU s per step (90 s per query)
+    "cpu": InerfConfig(name="cpu", steps=100, decay_every=34, rays_per_step=256, samples_per_ray=64,
+                       eval_pixels=2048, max_side=160),
     "full": InerfConfig(name="full", steps=300, rays_per_step=2048, eval_pixels=8192, max_side=400),
 }  # fmt: skip
 
@@ -224,7 +228,7 @@ def refine(
         r = t[:3, :3] @ r0
         dirs = d_cam[idx] @ r.T
         origins = (c0 + t[:3, 3]).expand_as(dirs)
-        out = model.render_rays(origins, dirs)
+        out = model.render_rays(origins, dirs, n_samples=cfg.samples_per_ray)
         return ((out["rgb"] @ weights - target[idx]) ** 2).mean()
 
     flags = [p.requires_grad for p in model.parameters()]
@@ -269,6 +273,7 @@ def _optimise(cfg, start, loss_at, eval_idx, n_pix, rng, device, whole, size) ->
         "mask_pixels": int(n_pix),
         "image_px": list(size),
         "steps": cfg.steps,
+        "samples_per_ray": cfg.samples_per_ray,  # None: the neural scene's own
         "initial_loss": initial,
         "final_loss": final,
         "loss_fell": bool(final < initial),

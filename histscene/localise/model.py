@@ -1,9 +1,11 @@
 """Ray-query cross-attention (paper Sec. 3.1, Eq. 3-4): image tokens query the candidate rays.
 
 One head. Queries ``Q = W_q F_q + P`` from the K image tokens (any backbone's width C; standardised per channel with
-the training tokens' statistics unless ``standardise_tokens`` is off) plus a 2-D token position code ``P``; keys
-``K_r = W_k psi_r(R)`` from the N ray features; ``A = softmax_N(Q K_r^T / sqrt d)`` (each patch distributes one unit
-of attention over the rays) and the ray score ``s_j = sum_k A_kj`` (so ``sum_j s_j = K``).
+the training tokens' statistics unless ``standardise_tokens`` is off) plus a 2-D token position code ``P`` (with
+``query_context = "layout"`` every query also gets ``MLP(pool_g(F))``, the tokens' layout average-pooled to a
+g x g grid: local descriptors carry no view of the whole image); keys ``K_r = W_k psi_r(R)`` from the N ray
+features; ``A = softmax_N(Q K_r^T / sqrt d)`` (each patch distributes one unit of attention over the rays) and the
+ray score ``s_j = sum_k A_kj`` (so ``sum_j s_j = K``).
 """
 
 from __future__ import annotations
@@ -44,6 +46,11 @@ class Localiser(nn.Module):
         self.query = nn.Linear(self.token_dim, cfg.width)
         self.position = nn.Linear(encoding_width(2, cfg.token_pos_freqs), cfg.width)
         self.key = nn.Linear(cfg.width, cfg.width)
+        self.context = None
+        if cfg.query_context == "layout":  # pooled token layout -> one vector added to every query
+            g = cfg.context_grid
+            self.context = nn.Sequential(nn.AdaptiveAvgPool2d(g), nn.Flatten(), nn.Linear(self.token_dim * g * g,
+                                         cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.width))  # fmt: skip
 
     def ray_keys(self, origins: torch.Tensor, directions: torch.Tensor, colours: torch.Tensor) -> torch.Tensor:
         """Keys (N, d) of N rays (origins ENU m, unit u, colours in [0, 1]; each (N, 3))."""
@@ -60,7 +67,10 @@ class Localiser(nn.Module):
         if self.standardise:
             tokens = (tokens - self.token_mean) / self.token_std
         pos = positional_encoding(token_grid_positions(h, w, tokens.device), self.pos_freqs)
-        return self.query(tokens.reshape(b, h * w, c)) + self.position(pos)[None]
+        q = self.query(tokens.reshape(b, h * w, c)) + self.position(pos)[None]
+        if self.context is not None:
+            q = q + self.context(tokens.permute(0, 3, 1, 2))[:, None]
+        return q
 
     def attention(self, tokens: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
         """A (B, K, N): softmax over the rays of ``q k^T / sqrt d`` (tokens (B, H, W, C), keys (N, d))."""

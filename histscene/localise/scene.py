@@ -93,8 +93,15 @@ def _summary(trained: TrainedLocaliser, meta: dict) -> dict:
         "token_seconds": meta.get("token_seconds"),
         "loss_first": trained.history[0]["loss"] if trained.history else None,
         "loss_last": trained.history[-1]["loss"] if trained.history else None,
+        # mean loss / the uniform scorer's loss over the last tenth of the logged steps (1: nothing learnt)
+        "loss_over_uniform_last": _loss_over_uniform(trained.history),
         "down_enu": trained.down.tolist(),
     }
+
+
+def _loss_over_uniform(history: list[dict]) -> float | None:
+    tail = [h for h in history[-max(1, len(history) // 10) :] if h.get("uniform_loss")]
+    return float(np.mean([h["loss"] for h in tail]) / np.mean([h["uniform_loss"] for h in tail])) if tail else None
 
 
 def scorer(scene: Scene, trained: TrainedLocaliser) -> RayScorer:

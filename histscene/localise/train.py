@@ -115,7 +115,11 @@ def train_localiser(
         opt.step()
         sched.step()
         if step % log_every == 0 or step == cfg.steps - 1:
-            history.append({"step": step, "loss": float(loss.detach()), "seconds": time.perf_counter() - t0})
+            # the MSE of a scorer that learnt nothing (every ray K / N) on the same batch: a loss near it means the
+            # scores do not depend on the image
+            uniform = float(torch.mean((target - k / target.shape[1]) ** 2))
+            history.append({"step": step, "loss": float(loss.detach()), "uniform_loss": uniform,
+                            "seconds": time.perf_counter() - t0})  # fmt: skip
     model.eval()
     return TrainedLocaliser(model=model, cfg=cfg, lambda_m=lam, down=np.asarray(down, float), backbone=backbone or {},
                             history=history, train_seconds=time.perf_counter() - t0)  # fmt: skip
