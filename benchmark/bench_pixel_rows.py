@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--localiser", default="tiny", help="localiser preset")
     ap.add_argument("--translator", default="cpu", help="translation preset")
     ap.add_argument("--inerf", default="cpu", help="iNeRF preset")
+    ap.add_argument("--backbone", default="classical-patch", help="patch backbone of the localiser (and adaptation)")
     ap.add_argument("--min-images", type=int, help="the translator's min_images (a scene smaller than the preset)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -44,13 +45,15 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     for name in args.rows:
         rows[name] = run_row(layout, name, localiser=args.localiser, translator=args.translator, inerf=args.inerf,
-                             min_images=args.min_images)  # fmt: skip
+                             min_images=args.min_images, backbone=args.backbone)  # fmt: skip
         print(name, rows[name], flush=True)
-    gains = {n: paired_gain(layout.dir / "eval" / "no_adaptation", layout.dir / "eval" / n) for n in rows
-             if "no_adaptation" in rows and n != "no_adaptation"}  # fmt: skip
+    tag = _tag(args.backbone)
+    gains = {n: paired_gain(layout.dir / "eval" / f"no_adaptation{tag}", layout.dir / "eval" / f"{n}{tag}")
+             for n in rows if "no_adaptation" in rows and n != "no_adaptation"}  # fmt: skip
     results = {
         "what": f"Table 2 rows on {args.scene} (localiser {args.localiser}, translator {args.translator}, "
         f"iNeRF {args.inerf}); MTE metres, MAE degrees, 95 % bootstrap intervals",
+        "backbone": args.backbone,
         "rows": rows,
         "gain_over_no_adaptation": gains,
         "load_average_1min": {"start": round(load0, 2), "end": round(os.getloadavg()[0], 2)},
@@ -60,13 +63,22 @@ def main() -> None:
     print(f"wrote {out}")
 
 
-def run_row(layout, name: str, *, localiser: str, translator: str, inerf: str = "cpu", min_images=None) -> dict:
-    """One row through ``baselines.registry.run_baseline`` and ``histscene.evaluation.evaluate`` (scores in
-    ``<scene>/eval/<row>/``): MTE (m), MAE (°), recalls, bootstrap intervals, the translator and iNeRF records."""
+def _tag(backbone: str) -> str:
+    """The suffix of a row's predictions and scores for a backbone other than the baselines' default."""
+    return "" if backbone == "classical-patch" else f"@{backbone}"
+
+
+def run_row(
+    layout, name: str, *, localiser: str, translator: str, inerf: str = "cpu", min_images=None,
+    backbone: str = "classical-patch",
+) -> dict:  # fmt: skip
+    """One row through ``baselines.registry.run_baseline`` and ``histscene.evaluation.evaluate`` (predictions in
+    ``<scene>/predictions/<row>[@<backbone>].json``, scores in ``<scene>/eval/<row>[@<backbone>]/``): MTE (m),
+    MAE (°), recalls, bootstrap intervals, the translator and iNeRF records."""
     from baselines.registry import run_baseline
     from histscene.evaluation import evaluate
 
-    kw = {"preset": localiser}
+    kw = {"preset": localiser, "backbone": backbone}
     if name.startswith("histrenerf"):
         kw["cyclegan_preset"] = translator
     elif not name.startswith("no_adaptation"):
@@ -76,8 +88,9 @@ def run_row(layout, name: str, *, localiser: str, translator: str, inerf: str = 
     if name.endswith("+inerf"):
         kw["inerf_preset"] = inerf
     t0 = time.perf_counter()
-    out = run_baseline(name, layout, **kw)
-    s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / name)["scenes"][layout.name]
+    tag = _tag(backbone)
+    out = run_baseline(name, layout, out=layout.dir / "predictions" / f"{name}{tag}.json", **kw)
+    s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / f"{name}{tag}")["scenes"][layout.name]
     meta = json.loads(out.read_text())["metadata"]
     return {
         "wall_s": round(time.perf_counter() - t0, 1),
