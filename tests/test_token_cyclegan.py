@@ -63,6 +63,26 @@ def test_same_seed_same_model_other_seed_other_model():
     assert not np.array_equal(adapt_tokens(a, h), adapt_tokens(c, h))
 
 
+def test_instance_noise_is_seeded_decays_to_zero_and_changes_training():
+    import torch
+
+    from histscene.adapt.token_cyclegan import _instance_noise
+
+    cfg = _cfg(steps=10, disc_noise=0.5)
+    x = torch.zeros(2, 12, 8, 8)
+    first, again = _instance_noise(cfg, 0)(x), _instance_noise(cfg, 0)(x)
+    torch.testing.assert_close(first, again)  # seeded by (seed, step)
+    assert 0.4 < float(first.std()) < 0.6  # the configured std at step 0
+    assert 0.2 < float(_instance_noise(cfg, 5)(x).std()) < 0.3  # half-way: half of it
+    assert torch.equal(_instance_noise(cfg, 10)(x), x) and torch.equal(_instance_noise(_cfg(steps=10), 0)(x), x)
+    h, m = _domains()
+    plain = train_token_cyclegan(h, m, scene="s", backbone="xfeat", config=_cfg(steps=4, log_every=1))
+    noisy = [train_token_cyclegan(h, m, scene="s", backbone="xfeat", config=_cfg(steps=4, log_every=1, disc_noise=1.0))
+             for _ in range(2)]  # fmt: skip
+    assert [r["loss_d"] for r in noisy[0].history] == [r["loss_d"] for r in noisy[1].history]
+    assert [r["loss_d"] for r in noisy[0].history] != [r["loss_d"] for r in plain.history]
+
+
 def test_checkpoint_round_trip_records_scene_backbone_and_shape(tmp_path):
     h, m = _domains()
     path = tmp_path / "cyclegan.pt"

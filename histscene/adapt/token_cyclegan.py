@@ -53,6 +53,11 @@ class TokenCycleGanConfig:
     decay_from: float = 0.5  # fraction of the steps after which the learning rate falls linearly to 0 (Zhu)
     batch_size: int = 8  # token grids per domain per step
     pool_size: int = 50  # history of generated grids shown to the discriminators (Shrivastava et al.); 0: off
+    # instance noise (Sonderby et al. 2016): Gaussian noise of this std (standardised token units) added to every
+    # grid a discriminator sees, real or generated, falling linearly to 0 at the last step; 0: off. With 25
+    # historic grids the discriminators otherwise separate the domains at once (loss ~0.001 on the demo) and the
+    # generators stay near the identity (docs/ADAPTATION.md)
+    disc_noise: float = 0.0
     min_historic: int = 8  # fewer historic training images is an error (too little to learn a domain from)
     min_targets: int = 8  # fewer selected contemporary targets is an error
     seed: int = 0  # initialisation, batch sampling and the pool
@@ -458,6 +463,18 @@ def train_token_cyclegan(
     return model
 
 
+def _instance_noise(config: TokenCycleGanConfig, step: int):
+    """x -> x + sigma N(0, 1), sigma = ``disc_noise`` falling linearly to 0 over the steps, seeded by (seed, step)."""
+    torch = _torch()
+    sigma = config.disc_noise * max(0.0, 1.0 - step / max(1, config.steps))
+    gen = torch.Generator().manual_seed(int(config.seed) * 1_000_003 + 11 * step + 5)
+
+    def noisy(x):
+        return x if sigma <= 0 else x + sigma * torch.randn(x.shape, generator=gen).to(x.device)
+
+    return noisy
+
+
 def _loop(model: TokenCycleGan, opt: dict, config: TokenCycleGanConfig, h_all, m_all, checkpoint, stop: int) -> None:
     """Optimisation steps from ``model.step`` up to ``stop`` (one G and one D update each), saving and logging."""
     torch = _torch()
@@ -477,9 +494,10 @@ def _loop(model: TokenCycleGan, opt: dict, config: TokenCycleGanConfig, h_all, m
         for o in opt.values():
             for group in o.param_groups:
                 group["lr"] = config.lr * lr_factor(step)
+        noisy = _instance_noise(config, step)
         # generators
         fake_m, fake_h = model.g_hm(h), model.g_mh(m)
-        pred_m, pred_h = model.d_m(fake_m), model.d_h(fake_h)
+        pred_m, pred_h = model.d_m(noisy(fake_m)), model.d_h(noisy(fake_h))
         gan = mse(pred_m, torch.ones_like(pred_m)) + mse(pred_h, torch.ones_like(pred_h))
         cycle = l1(model.g_mh(fake_m), h) + l1(model.g_hm(fake_h), m)
         identity = l1(model.g_hm(m), m) + l1(model.g_mh(h), h)
@@ -490,7 +508,7 @@ def _loop(model: TokenCycleGan, opt: dict, config: TokenCycleGanConfig, h_all, m
         # discriminators (LSGAN: real -> 1, generated -> 0; halved as in Zhu et al.)
         loss_d = 0.0
         for d, real, fake in ((model.d_m, m, pools["m"].query(fake_m)), (model.d_h, h, pools["h"].query(fake_h))):
-            pr, pf = d(real), d(fake.detach())
+            pr, pf = d(noisy(real)), d(noisy(fake.detach()))
             loss_d = loss_d + 0.5 * (mse(pr, torch.ones_like(pr)) + mse(pf, torch.zeros_like(pf)))
         opt["d"].zero_grad(set_to_none=True)
         loss_d.backward()
