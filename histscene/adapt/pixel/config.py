@@ -54,14 +54,14 @@ class PixelConfig:
             raise HistsceneError(f"preset {self.name!r}: size {self.size} is not divisible by 2^downsamplings")
 
 
-def _presets(model: str, full_blocks: int, lr: float) -> dict[str, PixelConfig]:
+def _presets(model: str, full_blocks: int, lr: float, cpu_steps: int = 1000) -> dict[str, PixelConfig]:
     return {
         "tiny": PixelConfig(name="tiny", model=model, size=32, width=8, res_blocks=1, disc_width=8, disc_layers=2,
                             style_dim=4, nce_patches=16, steps=4, batch_size=2, min_images=2, lr=lr, cpu_threads=1),
         # width 32: 2.7 CPU s per generator update on one thread (hours per run); two threads on the shared CPU
-        # were 15x slower than one (benchmark/bench_pixel.py): width 16, one thread, 1000 steps
+        # were 15x slower than one (benchmark/bench_pixel.py): width 16, one thread, 1000 steps (MUNIT 800)
         "cpu": PixelConfig(name="cpu", model=model, size=128, width=16, res_blocks=3, disc_width=16, disc_layers=3,
-                           steps=1000, batch_size=1, lr=lr, cpu_threads=1),
+                           steps=cpu_steps, batch_size=1, lr=lr, cpu_threads=1),
         "full": PixelConfig(name="full", model=model, size=256, width=64, res_blocks=full_blocks, disc_width=64,
                             disc_layers=3, nce_patches=256, steps=200_000, batch_size=1, min_images=16, lr=lr,
                             device="auto"),
@@ -72,7 +72,9 @@ PRESETS: dict[str, dict[str, PixelConfig]] = {
     "cyclegan": _presets("cyclegan", 9, 2e-4),
     "cut": _presets("cut", 9, 2e-4),
     "unit": _presets("unit", 4, 1e-4),
-    "munit": _presets("munit", 4, 1e-4),
+    # MUNIT's content and style encoders cost 0.91 CPU s per step: 1000 steps were 15.1 CPU minutes (16.7 wall
+    # minutes on the demo), over the 15-minute target; 800 steps are ~12
+    "munit": _presets("munit", 4, 1e-4, cpu_steps=800),
 }
 
 
