@@ -17,6 +17,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmark" / "results"
 README = REPO / "README.md"
@@ -388,9 +390,98 @@ def reference_method(results: Path) -> str:
     )
 
 
+PIXEL_ROWS = ("no_adaptation", "cyclegan", "cut", "unit", "munit")
+
+
+def pixel_baselines(results: Path) -> str:
+    """Table 2's pixel-space rows and every row's ``+inerf`` on the default demo (pixel_rows_demo.json from
+    bench_pixel_rows.py), with each row's paired gain over no adaptation."""
+    d = _load(results, "pixel_rows_demo.json")
+    rows, gains = d["rows"], d["gain_over_no_adaptation"]
+    lines = []
+    for base in PIXEL_ROWS:
+        for name in (base, f"{base}+inerf"):
+            if name not in rows:
+                continue
+            r = rows[name]
+            g = gains.get(name, {})
+            gain = (
+                f"{100 * g['mte']['gain']:+.0f} [{100 * g['mte']['ci95'][0]:+.0f}, {100 * g['mte']['ci95'][1]:+.0f}] / "
+                f"{100 * g['mae']['gain']:+.0f} [{100 * g['mae']['ci95'][0]:+.0f}, {100 * g['mae']['ci95'][1]:+.0f}]"
+                if "mte" in g
+                else ""
+            )
+            tr = r.get("translator") or {}
+            train = f"{tr['train_seconds'] / 60:.1f}" if tr.get("train_seconds") and name == base else ""
+            inerf = r.get("inerf") or {}
+            secs = [x for x in r.get("inerf_seconds_per_query") or [] if x is not None]
+            ine = (
+                f"{inerf['loss_fell']} of {inerf['refined']}, {inerf['median_moved_m']:.2f} m / "
+                f"{inerf['median_moved_deg']:.1f}°, {float(np.median(secs)):.1f} / {max(secs):.1f} s"
+                if inerf.get("refined")
+                else ""
+            )
+            lines.append(
+                f"| {name} | {r['mte_m']:.2f} {_ci(r['ci95']['mte_m'], 1)} | {r['mae_deg']:.1f} "
+                f"{_ci(r['ci95']['mae_deg'], 1)} | {gain} | {train} | {ine} |"
+            )
+    n = rows["no_adaptation"]["queries"]
+    return (
+        "**Pixel-space baselines and iNeRF** (`python benchmark/bench_pixel_rows.py --scene demo --rows no_adaptation "
+        "no_adaptation+inerf cyclegan cyclegan+inerf cut cut+inerf unit unit+inerf munit munit+inerf --localiser cpu "
+        "--translator cpu`, `pixel_rows_demo.json`, [docs/ADAPTATION.md](docs/ADAPTATION.md)): the default demo's "
+        f"{n} test queries against the exact truth; each translator `cpu` trained on the demo (one thread), then the "
+        "same `classical-patch` tokens and `cpu` localiser as no adaptation. Gain: `1 - row / no adaptation` of MTE "
+        "and MAE over the queries both localised, with its paired 95 % bootstrap interval (positive: the row helps). "
+        "Training: the translator's wall minutes on one thread while other jobs shared the 2 cores (load average "
+        f"{d['load_average_1min']['start']:.1f} at the start, {d['load_average_1min']['end']:.1f} at the end). iNeRF: "
+        "refinements whose grey loss fell, the median move, the median and slowest seconds per query (the same load; "
+        "`inerf_demo_cpu.json` times it alone).\n"
+        "\n| row | MTE (m) [95 %] | MAE (°) [95 %] | gain MTE / MAE (%) [95 %] | training (min) | iNeRF: loss fell, "
+        "moved, s per query (median / max) |\n|---|---:|---:|---:|---:|---|\n" + "\n".join(lines) + "\n"
+    )
+
+
+BACKBONES = ("classical-patch", "aliked", "xfeat", "efficientnet-lite0", "mobilenetv2", "disk")
+
+
+def localiser_backbones(results: Path) -> str:
+    """The localiser per token backbone on the default demo (localise_demo_cpu_<backbone>[_layout4].json from
+    bench_localise.py): held-out contemporary frames against their SfM poses, historic queries against the truth."""
+    lines = []
+    for b in BACKBONES:
+        for ctx in ("", "_layout4"):
+            path = results / f"localise_demo_cpu_{b}{ctx}.json"
+            if not path.exists():
+                continue
+            d = json.loads(path.read_text())
+            h = d["heldout_contemporary_vs_sfm_pose"]["scores"]
+            t = d["historic_test_vs_exact_truth"]["scores"]
+            ratio = d.get("loss_over_uniform_last")
+            lines.append(
+                f"| `{b}` | {'layout 4x4' if ctx else 'none'} | {h['localised']}/{h['queries']}, "
+                f"{t['localised']}/{t['queries']} | {h['median_te']:.1f} / {h['median_ae_deg']:.0f} | "
+                f"{t['mte']:.1f} / {t['mae_deg']:.0f} | {t['median_te']:.1f} / {t['median_ae_deg']:.0f} | "
+                f"{'–' if ratio is None else f'{ratio:.2f}'} | {d['train_seconds'] / 60:.1f} |"
+            )
+    first = json.loads((results / "localise_demo_cpu_classical-patch.json").read_text())
+    return (
+        "**Localiser per backbone** (`python benchmark/bench_localise.py --scene demo --root ROOT --preset cpu "
+        "--backbone B [--query-context layout]`, `localise_demo_cpu_<B>[_layout4].json`, "
+        "[docs/NEURAL.md](docs/NEURAL.md)): trained on "
+        f"{first['train_frames']} posed contemporary frames of the default demo, every 8th frame held out; "
+        f"{first['historic_test_vs_exact_truth']['count']} historic test queries against the exact truth; "
+        f"λ = {first['lambda_m']:.1f} m. Loss / uniform: the training loss over the last tenth of the steps divided by "
+        "that of a scorer that ignores the image (1: nothing learnt).\n"
+        "\n| backbone | query context | localised: held-out, historic | held-out frames: median m / ° | historic: MTE "
+        "m / MAE ° | historic: median m / ° | loss / uniform | training (min) |\n"
+        "|---|---|---:|---:|---:|---:|---:|---:|\n" + "\n".join(lines) + "\n"
+    )
+
+
 BLOCKS = (
     build_demo, real_photographs, leaderboard, table3, validation_trust, target_filter, evaluator, neural,
-    reference_method,
+    reference_method, localiser_backbones, pixel_baselines,
 )  # fmt: skip
 
 
