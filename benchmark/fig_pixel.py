@@ -30,6 +30,7 @@ def main() -> None:
     ap.add_argument("--root")
     ap.add_argument("--row", default="no_adaptation", help="the row whose poses before / after iNeRF are rendered")
     ap.add_argument("--width", type=int, default=160, help="render width (px)")
+    ap.add_argument("--dpi", type=int, default=110, help="resolution of the written figure (70 keeps 15 rows ~2 MB)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     import matplotlib
@@ -84,7 +85,7 @@ def main() -> None:
                  "(assumed intrinsics), reference render", fontsize=8)  # fmt: skip
     out = args.out or RESULTS / f"fig_pixel_{args.scene}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110, bbox_inches="tight")
+    fig.savefig(out, dpi=args.dpi, bbox_inches="tight")
     print(f"wrote {out} ({len(scene.test)} queries, columns: {', '.join(cols)})")
 
 
