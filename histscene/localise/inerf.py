@@ -65,7 +65,7 @@ PRESETS: dict[str, InerfConfig] = {
     "tiny": InerfConfig(name="tiny", steps=100, decay_every=40, rays_per_step=256, eval_pixels=1024, max_side=96,
                         sift_features=200, dilate_px=3),  # tests: seconds on one core
     # <= 10 s per query on one core of this CPU (benchmark/bench_pixel.py --inerf SCENE): 300 steps x 512 pixels
-    # x the demo TensoRF's 128 samples took 0.3 CPU s per step (90 s per query)
+    # x the demo TensoRF's 128 samples took 0.3 CPU s per step (86 s per query on the demo)
     "cpu": InerfConfig(name="cpu", steps=100, decay_every=34, rays_per_step=256, samples_per_ray=64,
                        eval_pixels=2048, max_side=160),
     "full": InerfConfig(name="full", steps=300, rays_per_step=2048, eval_pixels=8192, max_side=400),
