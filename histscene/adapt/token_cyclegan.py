@@ -465,12 +465,14 @@ def train_token_cyclegan(
 
 def _instance_noise(config: TokenCycleGanConfig, step: int):
     """x -> x + sigma N(0, 1), sigma = ``disc_noise`` falling linearly to 0 over the steps, seeded by (seed, step)."""
-    torch = _torch()
     sigma = config.disc_noise * max(0.0, 1.0 - step / max(1, config.steps))
+    if sigma <= 0:
+        return lambda x: x
+    torch = _torch()
     gen = torch.Generator().manual_seed(int(config.seed) * 1_000_003 + 11 * step + 5)
 
     def noisy(x):
-        return x if sigma <= 0 else x + sigma * torch.randn(x.shape, generator=gen).to(x.device)
+        return x + sigma * torch.randn(x.shape, generator=gen).to(x.device)
 
     return noisy
 
