@@ -62,8 +62,9 @@ class _Frames:
         self.poses, self.features = poses, feats
         self.point_ids = {}  # no model tracks: points are triangulated from the poses
 
-    def covisible(self, image_id, k):
-        return [j for j in self.ids if j != image_id][:k]
+    def covisible(self, image_id, k):  # frames at other camera centres, as ContemporaryFrames.covisible
+        centre = self.poses[image_id].centre
+        return [j for j in self.ids if np.linalg.norm(self.poses[j].centre - centre) > 1.0][:k]
 
     def projection(self, image_id):
         pose = self.poses[image_id]
@@ -142,6 +143,48 @@ def test_correspondences_triangulate_matches_from_posed_frames_and_pnp_recovers_
     assert rec.status == "registered", rec.failure_reason
     assert np.linalg.norm(rec.pose().centre - truth.centre) < 0.1
     assert abs(rec.focal_px / 700.0 - 1) < 0.01
+
+
+def test_growing_from_covisible_frames_stops_at_enough_frames_and_still_triangulates():
+    rng = np.random.default_rng(2)
+    n = 400
+    pts = np.c_[rng.uniform(-12, 12, n), rng.uniform(18, 24, n), rng.uniform(0, 14, n)]
+    desc = rng.normal(size=(n, 128)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    target = np.array([0.0, 20.0, 6.0])
+    centres = {1: [-4.0, 0.0, 1.6], 2: [-4.0, 0.0, 1.6], 3: [4.0, 1.0, 1.6], 4: [8.0, 2.0, 1.6], 5: [0.0, -3.0, 1.6]}
+    poses = {i: look_at_cam_from_world(np.array(c), target + [0.5 * i, 0, 0]) for i, c in centres.items()}
+    labels, feats = {}, {}
+    for i, pose in poses.items():
+        uv, z = _project(pose, pts, F, (W, H))
+        seen = np.flatnonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
+        feats[i] = learned.Features(uv[seen], desc[seen], (W, H))
+        labels[id(feats[i])] = seen
+    truth = look_at_cam_from_world(np.array([1.0, -6.0, 2.5]), target)
+    uv, z = _project(truth, pts, 700.0, (800, 600))
+    seen = np.flatnonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 800) & (uv[:, 1] >= 0) & (uv[:, 1] < 600))
+    query = learned.Features(uv[seen], desc[seen], (800, 600))
+    labels[id(query)] = seen
+
+    class Chain(_Frames):  # each frame's covisible frames: the next position along a walk
+        def covisible(self, image_id, k):
+            return {1: [3], 2: [3], 3: [4], 4: [5], 5: [1]}[image_id][:k]
+
+    def run(frames=_Frames, **kw):
+        kw = {"covisible_rounds": 1, "enough_frames": 0, **kw}
+        cfg = RegisterConfig(learned=LearnedConfig(top_k=1, min_pair_inliers=25, covisible_after=1, **kw))
+        return learned.correspondences(query, frames(poses, feats), _IdentityMatcher(labels, wrong=0.0), cfg)
+
+    q_all, _, every = run()  # one round: the retrieved frame's covisible frames, all of them
+    assert every["matched_frames"] == 1 + every["covisible_frames"] == 4
+    q_two, xyz, two = run(enough_frames=2)  # stops at the first covisible frame that verifies
+    assert two["matched_frames"] == two["verified_frames"] == 2
+    assert len(q_two) > 0.5 * len(seen)  # two centres: enough to triangulate
+    np.testing.assert_allclose(xyz, pts[seen[q_two]], atol=1e-6)
+    # growing: the covisible frames of frames verified in a later round are matched too
+    _, _, grown = run(Chain, covisible_rounds=3)
+    _, _, once = run(Chain)
+    assert once["matched_frames"] == 2 and grown["matched_frames"] == 4
 
 
 def _write_checkpoints(folder, swap=False):

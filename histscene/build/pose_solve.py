@@ -40,6 +40,7 @@ class Registration:
     num_matches: int | None = None  # matches after the ratio test (SIFT) or verified matches (learned)
     retrieved_frames: int | None = None  # retrieval: contemporary frames matched pairwise
     verified_frames: int | None = None  # retrieval: frames whose matches passed the fundamental-matrix check
+    matched_frames: int | None = None  # learned: frames matched by LightGlue (retrieved and covisible)
     num_lifted: int | None = None  # learned: keypoints given a 3-D point
     lifted_by: dict | None = None  # learned: how many by model tracks and by triangulation
     num_correspondences: int | None = None  # 2-D/3-D correspondences given to PnP

@@ -19,11 +19,13 @@ class LearnedConfig:
     device: str = "auto"  # auto (CUDA when available) | cpu | cuda
     max_keypoints: int = 2048  # ALIKED keypoints per image
     max_side: int = 1024  # long side images are downscaled to for ALIKED, px
-    top_k: int = 10  # contemporary frames matched by LightGlue per photo (most mutual nearest neighbours)
+    top_k: int = 10  # frames retrieved per photo (most mutual nearest neighbours), matched by LightGlue in turn
     min_pair_inliers: int = 25  # a frame counts with this many fundamental-matrix inliers
     min_angle_deg: float = 1.5  # triangulation: smallest angle between the two widest rays, degrees
-    covisible_after: int = 3  # triangulation: after this many verified frames (or the retrieved ones) ...
+    covisible_after: int = 1  # triangulation: after this many verified frames (or the retrieved ones) ...
     covisible_frames: int = 3  # ... also match each one's best covisible model frames at other positions
+    covisible_rounds: int = 4  # times frames verified since the last round add theirs (1: once; 0: never)
+    enough_frames: int = 6  # stop matching once this many frames are verified, after a covisible round (0: never)
     max_rmse_px: float = 4.0  # acceptance rule's RMSE bound with learned features, px (replaces acceptance's)
 
     CHOICES: ClassVar[dict] = {"device": ("auto", "cpu", "cuda")}

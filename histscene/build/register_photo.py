@@ -106,6 +106,7 @@ def register_learned(
     if keep is not None:
         keep["xyz"] = xyz
     rec.retrieved_frames, rec.verified_frames = stats["retrieved_frames"], stats["verified_frames"]
+    rec.matched_frames = stats["matched_frames"]
     rec.num_matches = stats["verified"]
     rec.num_lifted, rec.lifted_by = stats["lifted"], stats["lifted_by"]
     points = SimpleNamespace(xyz=dict(enumerate(xyz)))

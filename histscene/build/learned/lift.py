@@ -113,18 +113,25 @@ def correspondences(
     scores = {i: mutual_neighbours(query.desc, frames.features[i].desc) for i in frames.ids}
     top = sorted(scores, key=lambda i: (-scores[i], i))[: cfg.learned.top_k]
     per_kp: dict[int, list[tuple[int, int]]] = {}  # query keypoint -> [(frame, frame keypoint)]
-    stats = {"retrieved_frames": len(top), "verified_frames": 0, "matches": 0, "verified": 0}
+    stats = {"retrieved_frames": len(top), "matched_frames": 0, "verified_frames": 0, "matches": 0, "verified": 0}
     queue, done, verified = list(top), set(), []
-    expanded = bool(frames.point_ids)  # lifting through the model's tracks needs no second view
+    # lifting through the model's tracks needs no second view; triangulation does
+    rounds_left = 0 if frames.point_ids else cfg.learned.covisible_rounds
+    grown: set[int] = set()  # verified frames whose covisible frames are queued
+    stats["covisible_frames"] = 0
     while True:
-        if not expanded and (not queue or len(verified) >= cfg.learned.covisible_after):
+        fresh = [i for i in verified if i not in grown]
+        if rounds_left and fresh and (not queue or len(verified) >= cfg.learned.covisible_after):
             # triangulation needs a second view with a baseline: the model's best covisible frames at other
             # positions, of the frames verified so far (retrieval alone often finds one panorama only)
-            expanded = True
-            extra = [j for i in verified for j in frames.covisible(i, cfg.learned.covisible_frames) if j not in done]
-            queue = list(dict.fromkeys(extra)) + queue
-            stats["covisible_frames"] = len(set(extra))
-        if not queue:
+            rounds_left -= 1
+            grown.update(fresh)
+            extra = [j for i in fresh for j in frames.covisible(i, cfg.learned.covisible_frames) if j not in done]
+            extra = list(dict.fromkeys(extra))
+            queue = extra + [j for j in queue if j not in set(extra)]
+            stats["covisible_frames"] += len(extra)
+        enough = cfg.learned.enough_frames
+        if not queue or (enough and len(verified) >= enough and (grown or frames.point_ids)):
             break
         image_id = queue.pop(0)
         if image_id in done:
@@ -132,6 +139,7 @@ def correspondences(
         done.add(image_id)
         f = frames.features[image_id]
         raw, m = verified_match(matcher, query, f, cfg.verify_max_error_px)
+        stats["matched_frames"] += 1
         stats["matches"] += raw
         if len(m) < cfg.learned.min_pair_inliers:
             continue
