@@ -21,6 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_register_candidates import register_parts  # noqa: E402
+
 RESULTS = Path(__file__).parent / "results"
 STAGES = ("ingest", "reconstruct", "align", "register", "filter", "validate", "split", "audit")
 
@@ -62,6 +65,7 @@ def collect(scene_dir: Path) -> dict:
     if report.exists():
         r = json.loads(report.read_text())
         out["register"] = {k: r.get(k) for k in ("historic", "registered", "refused_by_acceptance_rule", "features")}
+        out["register"].update(register_parts(scene_dir))
     return out
 
 
