@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_pixel_rows import paired_gain, run_row  # noqa: E402
+from bench_pixel_rows import _tag, paired_gain, run_row  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 ROWS = ("no_adaptation", "histrenerf")
@@ -108,6 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--strengths", type=float, nargs="+", default=[0.0, 0.5, 1.0])
     ap.add_argument("--localiser", default="cpu", help="localiser preset (its checkpoint is reused)")
     ap.add_argument("--translator", default="cpu", help="token CycleGAN preset")
+    ap.add_argument("--backbone", default="classical-patch", help="token backbone of both rows (histscene.features)")
+    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     ap.add_argument("--work", type=Path, help="where the copies go (default ROOT/../<scene>-degradation)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
@@ -121,11 +123,14 @@ def main(argv=None) -> int:
             raise SystemExit(f"--strengths: {s} is outside [0, 1]")
     work = args.work or base.dir.parent.parent / f"{args.scene}-degradation"
     load0 = os.getloadavg()[0]
-    out = args.out or RESULTS / f"degradation_{args.scene}_{args.localiser}.json"
+    tag = _tag(args.backbone)
+    out = args.out or RESULTS / f"degradation_{args.scene}_{args.localiser}{tag.replace('@', '_')}.json"
     results = {
         "what": f"no_adaptation and histrenerf on {args.scene} with the historic photos' photographic defects at "
         f"each strength (0: none, 1: as generated); localiser {args.localiser} (trained once, on contemporary "
-        f"frames), token CycleGAN {args.translator} (trained per strength); MTE metres, MAE degrees, exact truth",
+        f"frames), token CycleGAN {args.translator} (trained per strength); backbone {args.backbone}; MTE metres, "
+        "MAE degrees, exact truth",
+        "backbone": args.backbone,
         "command": "python benchmark/bench_degradation.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "strengths": {},
     }
@@ -136,11 +141,14 @@ def main(argv=None) -> int:
         else:
             layout, made = _strength_copy(base, work, s)
         rows = {}
-        for name in ROWS:
-            rows[name] = run_row(layout, name, localiser=args.localiser, translator=args.translator)
+        for name in args.rows:
+            rows[name] = run_row(layout, name, localiser=args.localiser, translator=args.translator,
+                                 backbone=args.backbone)  # fmt: skip
             print(f"strength {s:g} {name}: MTE {rows[name]['mte_m']:.2f} m, MAE {rows[name]['mae_deg']:.2f}°",
                   flush=True)  # fmt: skip
-        gain = paired_gain(layout.dir / "eval" / "no_adaptation", layout.dir / "eval" / "histrenerf")
+        gain = None
+        if set(ROWS) <= set(args.rows):
+            gain = paired_gain(layout.dir / "eval" / f"no_adaptation{tag}", layout.dir / "eval" / f"histrenerf{tag}")
         results["strengths"][f"{s:g}"] = {"scene_dir": str(layout.dir), "images": made, "rows": rows,
                                           "histrenerf_gain_over_no_adaptation": gain}  # fmt: skip
         results["load_average_1min"] = {"start": round(load0, 2), "end": round(os.getloadavg()[0], 2)}
