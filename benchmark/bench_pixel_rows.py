@@ -36,16 +36,30 @@ def main() -> None:
     ap.add_argument("--inerf", default="cpu", help="iNeRF preset")
     ap.add_argument("--backbone", default="classical-patch", help="patch backbone of the localiser (and adaptation)")
     ap.add_argument("--min-images", type=int, help="the translator's min_images (a scene smaller than the preset)")
+    ap.add_argument(
+        "--cyclegan", nargs="+", default=[], metavar="FIELD=VALUE",
+        help="token CycleGAN fields replaced in the histrenerf rows (e.g. r1_gamma=10); the rows are then named "
+        "<row>-<field><value>",
+    )  # fmt: skip
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    overrides = {}
+    for item in args.cyclegan:
+        key, _, value = item.partition("=")
+        overrides[key] = json.loads(value)
+    suffix = "".join(f"-{k}{v}" for k, v in overrides.items())
     from histscene.layout import SceneLayout, write_json
 
     layout = SceneLayout.of(args.scene, args.root)
     rows = {}
     load0 = os.getloadavg()[0]
-    for name in args.rows:
-        rows[name] = run_row(layout, name, localiser=args.localiser, translator=args.translator, inerf=args.inerf,
-                             min_images=args.min_images, backbone=args.backbone)  # fmt: skip
+    for row in args.rows:
+        extra = (
+            {"cyclegan_overrides": overrides, "suffix": suffix} if row.startswith("histrenerf") and overrides else {}
+        )
+        name = row + extra.get("suffix", "")
+        rows[name] = run_row(layout, row, localiser=args.localiser, translator=args.translator, inerf=args.inerf,
+                             min_images=args.min_images, backbone=args.backbone, **extra)  # fmt: skip
         print(name, rows[name], flush=True)
     tag = _tag(args.backbone)
     gains = {n: paired_gain(layout.dir / "eval" / f"no_adaptation{tag}", layout.dir / "eval" / f"{n}{tag}")
@@ -70,7 +84,7 @@ def _tag(backbone: str) -> str:
 
 def run_row(
     layout, name: str, *, localiser: str, translator: str, inerf: str = "cpu", min_images=None,
-    backbone: str = "classical-patch",
+    backbone: str = "classical-patch", cyclegan_overrides: dict | None = None, suffix: str = "",
 ) -> dict:  # fmt: skip
     """One row through ``baselines.registry.run_baseline`` and ``histscene.evaluation.evaluate`` (predictions in
     ``<scene>/predictions/<row>[@<backbone>].json``, scores in ``<scene>/eval/<row>[@<backbone>]/``): MTE (m),
@@ -81,6 +95,8 @@ def run_row(
     kw = {"preset": localiser, "backbone": backbone}
     if name.startswith("histrenerf"):
         kw["cyclegan_preset"] = translator
+        if cyclegan_overrides:
+            kw["cyclegan_overrides"] = cyclegan_overrides
     elif not name.startswith("no_adaptation"):
         kw["translator_preset"] = translator
         if min_images is not None:
@@ -89,8 +105,10 @@ def run_row(
         kw["inerf_preset"] = inerf
     t0 = time.perf_counter()
     tag = _tag(backbone)
-    out = run_baseline(name, layout, out=layout.dir / "predictions" / f"{name}{tag}.json", **kw)
-    s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / f"{name}{tag}")["scenes"][layout.name]
+    out = run_baseline(name, layout, out=layout.dir / "predictions" / f"{name}{suffix}{tag}.json", **kw)
+    s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / f"{name}{suffix}{tag}")["scenes"][
+        layout.name
+    ]
     meta = json.loads(out.read_text())["metadata"]
     return {
         "wall_s": round(time.perf_counter() - t0, 1),

@@ -83,6 +83,20 @@ def test_instance_noise_is_seeded_decays_to_zero_and_changes_training():
     assert [r["loss_d"] for r in noisy[0].history] != [r["loss_d"] for r in plain.history]
 
 
+def test_r1_penalty_softens_the_discriminators_repeats_and_leaves_the_digest_alone_when_off():
+    from histscene.adapt.token_cyclegan import config_digest, trained_fields
+
+    h, m = _domains()
+    plain = train_token_cyclegan(h, m, scene="s", backbone="xfeat", config=_cfg(steps=6, log_every=1))
+    r1 = [train_token_cyclegan(h, m, scene="s", backbone="xfeat", config=_cfg(steps=6, log_every=1, r1_gamma=10.0))
+          for _ in range(2)]  # fmt: skip
+    assert [r["loss_d"] for r in r1[0].history] == [r["loss_d"] for r in r1[1].history]
+    # the penalty is part of the discriminators' loss: from the first step on it is larger than without it
+    assert r1[0].history[0]["loss_d"] > plain.history[0]["loss_d"]
+    assert "r1_gamma" not in trained_fields(_cfg()) and "r1_gamma" in trained_fields(_cfg(r1_gamma=1.0))
+    assert config_digest(_cfg()) != config_digest(_cfg(r1_gamma=1.0))
+
+
 def test_checkpoint_round_trip_records_scene_backbone_and_shape(tmp_path):
     h, m = _domains()
     path = tmp_path / "cyclegan.pt"

@@ -58,6 +58,10 @@ class TokenCycleGanConfig:
     # historic grids the discriminators otherwise separate the domains at once (loss ~0.001 on the demo) and the
     # generators stay near the identity (docs/ADAPTATION.md)
     disc_noise: float = 0.0
+    # R1 penalty (Mescheder et al. 2018): gamma / 2 x the squared gradient of each discriminator's score on real
+    # grids, added to its loss; it keeps the discriminators from becoming too steep to give the generators a
+    # direction; 0: off (and left out of the config digest, so earlier checkpoints keep theirs)
+    r1_gamma: float = 0.0
     min_historic: int = 8  # fewer historic training images is an error (too little to learn a domain from)
     min_targets: int = 8  # fewer selected contemporary targets is an error
     seed: int = 0  # initialisation, batch sampling and the pool
@@ -128,7 +132,10 @@ RUNTIME_FIELDS = frozenset({"name", "device", "cpu_threads", "save_every", "log_
 
 def trained_fields(cfg: TokenCycleGanConfig) -> dict:
     """The config fields that change the trained weights (all but the name, device, threads and logging)."""
-    return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
+    out = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
+    if out["r1_gamma"] == 0.0:  # an option added later, off: the digest stays what it was before it existed
+        del out["r1_gamma"]
+    return out
 
 
 def config_digest(cfg: TokenCycleGanConfig) -> str:
@@ -510,8 +517,14 @@ def _loop(model: TokenCycleGan, opt: dict, config: TokenCycleGanConfig, h_all, m
         # discriminators (LSGAN: real -> 1, generated -> 0; halved as in Zhu et al.)
         loss_d = 0.0
         for d, real, fake in ((model.d_m, m, pools["m"].query(fake_m)), (model.d_h, h, pools["h"].query(fake_h))):
-            pr, pf = d(noisy(real)), d(noisy(fake.detach()))
+            seen = noisy(real)
+            if config.r1_gamma > 0:
+                seen = seen.detach().requires_grad_(True)
+            pr, pf = d(seen), d(noisy(fake.detach()))
             loss_d = loss_d + 0.5 * (mse(pr, torch.ones_like(pr)) + mse(pf, torch.zeros_like(pf)))
+            if config.r1_gamma > 0:
+                (grad,) = torch.autograd.grad(pr.sum(), seen, create_graph=True)
+                loss_d = loss_d + 0.5 * config.r1_gamma * grad.pow(2).flatten(1).sum(1).mean()
         opt["d"].zero_grad(set_to_none=True)
         loss_d.backward()
         opt["d"].step()
