@@ -118,6 +118,7 @@ def correspondences(
     # lifting through the model's tracks needs no second view; triangulation does
     rounds_left = 0 if frames.point_ids else cfg.learned.covisible_rounds
     grown: set[int] = set()  # verified frames whose covisible frames are queued
+    enough = cfg.learned.enough_frames
     stats["covisible_frames"] = 0
     while True:
         fresh = [i for i in verified if i not in grown]
@@ -126,11 +127,11 @@ def correspondences(
             # positions, of the frames verified so far (retrieval alone often finds one panorama only)
             rounds_left -= 1
             grown.update(fresh)
-            extra = [j for i in fresh for j in frames.covisible(i, cfg.learned.covisible_frames) if j not in done]
-            extra = list(dict.fromkeys(extra))
-            queue = extra + [j for j in queue if j not in set(extra)]
+            extra = list(dict.fromkeys(
+                j for i in fresh for j in frames.covisible(i, cfg.learned.covisible_frames) if j not in done
+            ))  # fmt: skip
+            queue = extra + [j for j in queue if j not in extra]
             stats["covisible_frames"] += len(extra)
-        enough = cfg.learned.enough_frames
         if not queue or (enough and len(verified) >= enough and (grown or frames.point_ids)):
             break
         image_id = queue.pop(0)
