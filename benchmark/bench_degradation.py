@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_pixel_rows import _tag, paired_gain, run_row  # noqa: E402
+from bench_pixel_rows import backbone_tag, paired_gain, run_row  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 ROWS = ("no_adaptation", "histrenerf")
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"--strengths: {s} is outside [0, 1]")
     work = args.work or base.dir.parent.parent / f"{args.scene}-degradation"
     load0 = os.getloadavg()[0]
-    tag = _tag(args.backbone)
+    tag = backbone_tag(args.backbone)
     out = args.out or RESULTS / f"degradation_{args.scene}_{args.localiser}{tag.replace('@', '_')}.json"
     results = {
         "what": f"no_adaptation and histrenerf on {args.scene} with the historic photos' photographic defects at "

@@ -54,14 +54,13 @@ def main() -> None:
     rows = {}
     load0 = os.getloadavg()[0]
     for row in args.rows:
-        extra = (
-            {"cyclegan_overrides": overrides, "suffix": suffix} if row.startswith("histrenerf") and overrides else {}
-        )
-        name = row + extra.get("suffix", "")
+        own = suffix if row.startswith("histrenerf") else ""  # the overrides apply to the histrenerf rows only
+        name = row + own
         rows[name] = run_row(layout, row, localiser=args.localiser, translator=args.translator, inerf=args.inerf,
-                             min_images=args.min_images, backbone=args.backbone, **extra)  # fmt: skip
+                             min_images=args.min_images, backbone=args.backbone,
+                             cyclegan_overrides=overrides if own else None, suffix=own)  # fmt: skip
         print(name, rows[name], flush=True)
-    tag = _tag(args.backbone)
+    tag = backbone_tag(args.backbone)
     gains = {n: paired_gain(layout.dir / "eval" / f"no_adaptation{tag}", layout.dir / "eval" / f"{n}{tag}")
              for n in rows if "no_adaptation" in rows and n != "no_adaptation"}  # fmt: skip
     results = {
@@ -77,7 +76,7 @@ def main() -> None:
     print(f"wrote {out}")
 
 
-def _tag(backbone: str) -> str:
+def backbone_tag(backbone: str) -> str:
     """The suffix of a row's predictions and scores for a backbone other than the baselines' default."""
     return "" if backbone == "classical-patch" else f"@{backbone}"
 
@@ -104,7 +103,7 @@ def run_row(
     if name.endswith("+inerf"):
         kw["inerf_preset"] = inerf
     t0 = time.perf_counter()
-    tag = _tag(backbone)
+    tag = backbone_tag(backbone)
     out = run_baseline(name, layout, out=layout.dir / "predictions" / f"{name}{suffix}{tag}.json", **kw)
     s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / f"{name}{suffix}{tag}")["scenes"][
         layout.name

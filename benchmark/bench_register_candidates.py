@@ -1,6 +1,6 @@
 """Register-stage settings side by side on one built scene: what each costs and what it registers.
 
-    python benchmark/bench_register_candidates.py --scene-dir ROOT/demo --tag demo [--candidates default kp1024]
+    python benchmark/bench_register_candidates.py --scene-dir ROOT/demo --tag demo [--candidates every grow6]
 
 ``--scene-dir`` is a scene folder built at least through ``align`` (``histscene build``). Each candidate is a set of
 ``[build]`` settings (``CANDIDATES`` below) applied to a copy of that folder's resolved config. For each, in turn
@@ -27,12 +27,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from histscene.config import dump_toml, load_config
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_build import stage_times  # noqa: E402
+
+from histscene.config import dump_toml, load_config  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 STAGES = ("register", "filter", "validate", "split", "audit")
 # left out of the copies: what the stages rerun here write, and what they do not read
-SKIP = ("registration", "validation", "targets", "gt", "neural", "features", "learned_features", "review")
+SKIP = ("registration", "validation", "targets", "gt", "neural", "features", "review")
 
 # name -> {dotted [build] key: value}
 # the settings before the learned path grew from covisible frames and stopped at enough of them
@@ -75,7 +78,7 @@ def with_settings(cfg, settings: dict):
 def copy_scene(src: Path, dst: Path) -> None:
     def ignore(folder: str, names: list[str]) -> list[str]:
         top = Path(folder) == src
-        return [n for n in names if (top and n in SKIP) or n == "learned_features"]
+        return [n for n in names if (top and n in SKIP) or n == "learned_features"]  # the feature cache, anywhere
 
     shutil.copytree(src, dst, ignore=ignore)
     for marker in (dst / "stages").glob("*.done.json"):
@@ -120,11 +123,7 @@ def register_parts(scene_dir: Path) -> dict:
 
 
 def summarise(scene_dir: Path, wall: float) -> dict:
-    stages = {}
-    for marker in sorted((scene_dir / "stages").glob("*.done.json")):
-        m = json.loads(marker.read_text())
-        if m["stage"] in STAGES:
-            stages[m["stage"]] = round(m["seconds"], 1)
+    stages = {k: round(v["seconds"], 1) for k, v in stage_times(scene_dir).items() if k in STAGES}
     out = {"wall_s": round(wall, 1), "stage_seconds": stages, **register_parts(scene_dir)}
     audit_path = scene_dir / "audit.json"
     if audit_path.exists():

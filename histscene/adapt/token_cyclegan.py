@@ -128,14 +128,17 @@ def get_preset(name: str) -> TokenCycleGanConfig:
 
 # the fields the trained weights do not depend on
 RUNTIME_FIELDS = frozenset({"name", "device", "cpu_threads", "save_every", "log_every"})
+# options added after checkpoints existed, with their "off" value: left out of the digest while off, so those
+# checkpoints keep theirs
+ADDED_OFF = {"r1_gamma": 0.0}
 
 
 def trained_fields(cfg: TokenCycleGanConfig) -> dict:
     """The config fields that change the trained weights (all but the name, device, threads and logging)."""
-    out = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
-    if out["r1_gamma"] == 0.0:  # an option added later, off: the digest stays what it was before it existed
-        del out["r1_gamma"]
-    return out
+    return {
+        k: v for k, v in dataclasses.asdict(cfg).items()
+        if k not in RUNTIME_FIELDS and not (k in ADDED_OFF and v == ADDED_OFF[k])
+    }  # fmt: skip
 
 
 def config_digest(cfg: TokenCycleGanConfig) -> str:
