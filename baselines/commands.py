@@ -28,6 +28,11 @@ def register(sub) -> None:
         choices=["auto", "exact", "pipeline"],
         help="truth that scores them: auto (default) = the exact truth where the scene has one (the demo)",
     )
+    pub.add_argument(
+        "--backbone",
+        help="patch backbone of the neural baselines (default: theirs, classical-patch); their rows are then named "
+        "<baseline>@<backbone>, beside the rows already under --out",
+    )
     pub.add_argument("-o", "--out", type=Path, default=Path("leaderboards"), help="leaderboard folder")
     pub.set_defaults(func=_publish)
     p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
@@ -59,7 +64,8 @@ def _publish(args) -> int:
     from histscene.layout import SceneLayout
 
     result = publish(
-        SceneLayout.of(args.scene, args.root), args.out, names=args.only, split=args.split, truth=args.truth
-    )
+        SceneLayout.of(args.scene, args.root), args.out, names=args.only, split=args.split, truth=args.truth,
+        backbone=args.backbone,
+    )  # fmt: skip
     print(f"leaderboard written to {args.out}: {', '.join(result['files'])}")
     return 0

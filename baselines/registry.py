@@ -25,6 +25,7 @@ from histscene.layout import SceneLayout
 log = logging.getLogger("baselines")
 
 BASELINES: dict[str, str] = {
+    "mean_pose": "baselines.mean_pose:predict",  # the mean contemporary camera for every query: the chance level
     "retrieval": "baselines.retrieval:predict",  # pose of the most similar contemporary image (global descriptor)
     "sift_pnp": "baselines.sift_pnp:predict",  # SIFT matches to the sparse model + PnP-RANSAC
     "no_adaptation": "baselines.no_adaptation:predict",  # ray-query localiser on the historic tokens as they are
@@ -48,6 +49,8 @@ BASELINES: dict[str, str] = {
 GROUND_TRUTH_PIPELINE: frozenset[str] = frozenset({"sift_pnp"})
 # run `histscene neural <scene>` before these
 PIXEL_BASELINES = ("cyclegan", "cut", "unit", "munit")  # image translation before the localiser
+# the patch backbone of the neural baselines when none is given: DINOv2's weights do not load offline
+DEFAULT_BACKBONE = "classical-patch"
 NEEDS_NEURAL_SCENE = {"no_adaptation", "histrenerf", *PIXEL_BASELINES} | {n for n in BASELINES if n.endswith("+inerf")}
 
 
@@ -74,8 +77,14 @@ def get_baseline(name: str):
     return getattr(importlib.import_module(module), func)
 
 
-def run_baseline(name: str, layout: SceneLayout, *, split: str = "test", out: Path | None = None, **options) -> Path:
-    """Run baseline ``name`` on a scene folder and write its predictions.json; returns the file's path."""
+def run_baseline(
+    name: str, layout: SceneLayout, *, split: str = "test", out: Path | None = None, label: str | None = None,
+    **options,
+) -> Path:  # fmt: skip
+    """Run baseline ``name`` on a scene folder and write its predictions.json; returns the file's path.
+
+    ``label``: the method name written into the predictions (what the evaluator and the leaderboard call the row;
+    default ``name``), e.g. ``no_adaptation@efficientnet-lite0`` for a run with another backbone."""
     from histscene.build.pipeline import quiet_colmap
     from histscene.evaluation import write_predictions
 
@@ -84,12 +93,13 @@ def run_baseline(name: str, layout: SceneLayout, *, split: str = "test", out: Pa
     t0 = time.perf_counter()
     result: BaselineOutput = predict(layout=layout, split=split, **options)
     seconds = time.perf_counter() - t0
-    out = Path(out) if out else layout.dir / "predictions" / f"{name}.json"
+    label = label or name
+    out = Path(out) if out else layout.dir / "predictions" / f"{label}.json"
     metadata = {"baseline": name, "scene": layout.name, "split": split, "wall_time_s": round(seconds, 2)}
     metadata.update(result.metadata)
     if name in GROUND_TRUTH_PIPELINE:
         metadata["ground_truth_pipeline"] = True
-    write_predictions(out, name, result.poses, metadata=metadata, reasons=result.reasons, extras=result.extras)
+    write_predictions(out, label, result.poses, metadata=metadata, reasons=result.reasons, extras=result.extras)
     n_ok = sum(p is not None for p in result.poses.values())
-    log.info(f"baseline {name}: {n_ok}/{len(result.poses)} queries localised in {seconds:.1f} s -> {out}")
+    log.info(f"baseline {label}: {n_ok}/{len(result.poses)} queries localised in {seconds:.1f} s -> {out}")
     return out

@@ -124,3 +124,34 @@ def test_publish_writes_the_paper_s_rows_beside_the_measured_ones(tmp_path, monk
     assert any(line.startswith("| measured | demo | Img. CUT | cut | not run |") for line in md.splitlines())
     readme = (out / "README.md").read_text()
     assert "[paper_tables.md](paper_tables.md)" in readme and "its scenes Arc, Brandenburg, Duomo" in readme
+
+
+def test_publish_with_another_backbone_adds_tagged_rows_beside_the_earlier_ones(tmp_path, monkeypatch):
+    """publish --backbone: the neural baselines get the backbone and rows named <name>@<backbone>, the others keep
+    their names and get none, and the tables hold the rows of the earlier publish too."""
+    from baselines import registry
+    from baselines.publish import publish
+    from histscene.evaluation import load_predictions
+    from histscene.layout import SceneLayout
+
+    gt = make_scene(tmp_path / "root", n=6)
+    seen = []
+
+    def fake(name):
+        def predict(*, layout, split="test", **options):
+            seen.append((name, options))
+            shift = 3.0 if options.get("backbone") == "xfeat" else 1.0
+            return registry.BaselineOutput(poses={q: perturb(p, [shift, 0, 0], 0.0) for q, p in gt.items()})
+
+        return predict
+
+    monkeypatch.setattr(registry, "get_baseline", fake)
+    layout, out = SceneLayout.of("demo", tmp_path / "root"), tmp_path / "lb"
+    publish(layout, out, names=["cyclegan"])
+    publish(layout, out, names=["cyclegan", "sift_pnp"], backbone="xfeat")
+    assert seen == [("cyclegan", {}), ("cyclegan", {"backbone": "xfeat"}), ("sift_pnp", {})]
+    assert sorted(p.name for p in (out / "summaries").iterdir()) == ["cyclegan", "cyclegan@xfeat", "sift_pnp"]
+    assert load_predictions(layout.dir / "predictions" / "cyclegan@xfeat.json").method == "cyclegan@xfeat"
+    rows = {line.split(" | ")[0].removeprefix("| "): line.split(" | ")[1] for line in
+            (out / "README.md").read_text().splitlines() if line.startswith("| cyclegan")}  # fmt: skip
+    assert rows == {"cyclegan": "**1.000**", "cyclegan@xfeat": "3.000"}  # best in bold
