@@ -16,7 +16,8 @@ measured about the posed contemporary cameras' mean centre ``m`` (scene ENU, met
 
 Two references: ``mean_pose`` (every query at the mean contemporary camera: no photo used) and *random azimuth*
 (each true camera turned about the vertical through ``m`` to 360 evenly spaced azimuths: the MTE of a method
-that finds the right distance and height and a random side). Writes benchmark/results/chance_<scene>[_<tag>].json.
+that finds the right distance and height and a random side); and for bench_localise.py's held-out contemporary
+frames, the mean pose of the other posed frames. Writes benchmark/results/chance_<scene>[_<tag>].json.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def main() -> None:
     ap.add_argument("--rows", nargs="+", required=True, help="prediction names under <scene>/predictions/")
     ap.add_argument("--tag", help="suffix of the results file (e.g. the backbone)")
     args = ap.parse_args()
+    from baselines.mean_pose import mean_pose
     from baselines.registry import run_baseline
     from histscene.data import Scene
     from histscene.evaluation import load_predictions
@@ -89,6 +91,13 @@ def main() -> None:
             **horizontal_parts(centres, true_c, middle),
         }
     all_true = np.array([t.centre for t in truth.values()])
+    # the same reference for bench_localise.py's held-out contemporary frames (every 8th posed frame by id)
+    posed = sorted((f for f in scene.contemporary if f.cam_from_world is not None), key=lambda f: f.image_id)
+    held = posed[7::8]
+    ref = mean_pose([f.cam_from_world for f in posed if f not in held])
+    held_t = np.array([np.linalg.norm(ref.centre - f.cam_from_world.centre) for f in held])
+    held_rot = np.stack([f.cam_from_world.rotation for f in held])
+    held_r = rotation_errors_deg(held_rot, np.broadcast_to(ref.rotation, held_rot.shape))
     out = {
         "what": "localiser rows against chance on the exact truth: MTE (m), MAE (deg), and the centre error's "
         "horizontal radius (m) and azimuth error (deg) about the contemporary cameras' mean centre",
@@ -96,12 +105,24 @@ def main() -> None:
         "frame": "scene ENU metres; rotations cam_from_world",
         "middle_enu_m": middle.tolist(),
         "random_azimuth_mte_m": random_azimuth_mte(all_true, middle),
+        "heldout_contemporary_mean_pose": {
+            "what": "bench_localise.py's held-out contemporary frames (every 8th posed frame by id) scored against "
+            "the mean pose of the other posed frames: the chance level of its heldout_contemporary_vs_sfm_pose",
+            "frames": len(held),
+            "mte_m": float(held_t.mean()),
+            "median_te_m": float(np.median(held_t)),
+            "mae_deg": float(held_r.mean()),
+            "median_ae_deg": float(np.median(held_r)),
+        },
         "rows": rows,
     }
     RESULTS.mkdir(exist_ok=True)
     dest = RESULTS / f"chance_{args.scene}{'_' + args.tag if args.tag else ''}.json"
     dest.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"random azimuth: MTE {out['random_azimuth_mte_m']:.1f} m")
+    h = out["heldout_contemporary_mean_pose"]
+    print(f"random azimuth: MTE {out['random_azimuth_mte_m']:.1f} m; held-out contemporary frames against the mean "
+          f"pose: MTE {h['mte_m']:.1f} m (median {h['median_te_m']:.1f}), MAE {h['mae_deg']:.1f}° (median "
+          f"{h['median_ae_deg']:.1f})")  # fmt: skip
     for name, r in rows.items():
         print(f"{name:45s} MTE {r['mte_m']:5.1f} m  MAE {r['mae_deg']:5.1f}°  radius {r['radius_m']:5.1f} m "
               f"(truth {r['true_radius_m']:.1f})  azimuth error {r['azimuth_error_deg']:5.1f}°")  # fmt: skip
