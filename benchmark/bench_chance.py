@@ -6,8 +6,9 @@ round which side of it.
 
 reads ``<scene>/predictions/<row>.json`` of each row (run by ``histscene baseline publish`` or
 ``benchmark/bench_pixel_rows.py``; ``mean_pose`` is run here when its file is missing) and scores them against
-the exact truth (``gt/test-exact.json``). Per row: MTE (m) and MAE (°), and two parts of the centre error,
-measured about the posed contemporary cameras' mean centre ``m`` (scene ENU, metres; the middle of the scene):
+the exact truth (``gt/test-exact.json``). Per row: MTE (m) and MAE (°), mean_pose's MTE over the queries the row
+localised, and two parts of the centre error, measured about the posed contemporary cameras' mean centre ``m``
+(scene ENU, metres; the middle of the scene):
 
 - *radius*: the mean horizontal distance of the predicted centres from ``m`` (the truth's is given beside it).
   A centre pulled towards the middle lowers the MTE of a row whose centres are on the wrong side;
@@ -70,7 +71,7 @@ def main() -> None:
     pred_dir = scene.layout.dir / "predictions"
     if not (pred_dir / "mean_pose.json").exists():
         run_baseline("mean_pose", scene.layout)
-    rows = {}
+    rows, chance_te = {}, None
     for name in ["mean_pose", *[r for r in args.rows if r != "mean_pose"]]:
         path = pred_dir / f"{name}.json"
         if not path.exists():
@@ -82,11 +83,15 @@ def main() -> None:
         centres = -np.einsum("nji,nj->ni", r_pred, t_pred)
         true_c = np.array([truth[q].centre for q in ids])
         true_r = np.stack([truth[q].rotation for q in ids])
+        te = dict(zip(ids, np.linalg.norm(centres - true_c, axis=1), strict=True))
+        chance_te = chance_te or te  # mean_pose's, which comes first
         rows[name] = {
             "predictions": str(path),
             "localised": len(ok),
             "queries": len(truth),
-            "mte_m": float(np.linalg.norm(centres - true_c, axis=1).mean()),
+            "mte_m": float(np.mean(list(te.values()))),
+            # mean_pose's MTE over the queries this row localised: the chance level for its own queries
+            "mean_pose_mte_same_queries_m": float(np.mean([chance_te[q] for q in ids])),
             "mae_deg": float(rotation_errors_deg(true_r, r_pred).mean()),
             **horizontal_parts(centres, true_c, middle),
         }
@@ -124,7 +129,8 @@ def main() -> None:
           f"pose: MTE {h['mte_m']:.1f} m (median {h['median_te_m']:.1f}), MAE {h['mae_deg']:.1f}° (median "
           f"{h['median_ae_deg']:.1f})")  # fmt: skip
     for name, r in rows.items():
-        print(f"{name:45s} MTE {r['mte_m']:5.1f} m  MAE {r['mae_deg']:5.1f}°  radius {r['radius_m']:5.1f} m "
+        print(f"{name:45s} MTE {r['mte_m']:5.1f} m (mean_pose {r['mean_pose_mte_same_queries_m']:.1f})  "
+              f"MAE {r['mae_deg']:5.1f}°  radius {r['radius_m']:5.1f} m "
               f"(truth {r['true_radius_m']:.1f})  azimuth error {r['azimuth_error_deg']:5.1f}°")  # fmt: skip
     print(f"written to {dest}")
 

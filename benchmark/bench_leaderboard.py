@@ -2,13 +2,16 @@
 
     histscene build demo --root ROOT                       # or: python benchmark/bench_build.py --keep ROOT
     python benchmark/bench_leaderboard.py --root ROOT [--only sift_pnp retrieval no_adaptation histrenerf]
+        [--backbones classical-patch efficientnet-lite0 [--backbone-only no_adaptation histrenerf]]
 
 runs ``histscene baseline publish demo --split test --out leaderboards`` (every baseline the scene has the inputs
 for, or those of ``--only``, scored against the exact demo poses; the neural ones need ``histscene neural demo``)
-and ``histscene table3 demo --out leaderboards``, then writes
-benchmark/results/leaderboard_demo.json (per baseline: queries, localised, MTE in metres, MAE in degrees) and
-benchmark/results/table3_demo.json (Table 3's row: the diagnostics' means, modern vs historic). The README's
-measured figures are generated from these files by ``python tools/readme_figures.py``.
+once per backbone of ``--backbones``: the first publish runs every baseline, each later one the neural baselines
+on that backbone (or those of ``--backbone-only``), their rows named ``<baseline>@<backbone>``. Without ``--only``
+the rows of an earlier leaderboard (``<out>/summaries/``) are removed first. Then ``histscene table3 demo --out
+leaderboards``, and it writes benchmark/results/leaderboard_demo.json (per row: queries, localised, MTE in metres,
+MAE in degrees) and benchmark/results/table3_demo.json (Table 3's row: the diagnostics' means, modern vs
+historic). The README's measured figures are generated from these files by ``python tools/readme_figures.py``.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -62,26 +66,36 @@ def main() -> None:
     ap.add_argument("--scene", default="demo")
     ap.add_argument("--out", type=Path, default=REPO / "leaderboards", help="leaderboard folder")
     ap.add_argument("--only", nargs="+", metavar="NAME", help="these baselines only (publish --only)")
+    ap.add_argument(
+        "--backbones", nargs="+", default=["classical-patch"], metavar="B",
+        help="patch backbones of the neural baselines, one publish each (the first: the baselines' default)",
+    )  # fmt: skip
+    ap.add_argument("--backbone-only", nargs="+", metavar="NAME", help="the baselines of the later backbones")
     args = ap.parse_args()
     root, split = str(args.root), "test"
     load_before = os.getloadavg()[0]  # as given: the summaries record the ground truth's path
     only = ["--only", *args.only] if args.only else []
-    publish_s = histscene(
-        "baseline", "publish", args.scene, "--root", root, "--split", split, "--out", str(args.out), *only
-    )
+    commands, publish_s = [], {}
+    if not args.only and (args.out / "summaries").is_dir():  # a whole new leaderboard: no row of an earlier one
+        shutil.rmtree(args.out / "summaries")
+    for i, backbone in enumerate(args.backbones):
+        later = ["--backbone", backbone, *(["--only", *args.backbone_only] if args.backbone_only else [])]
+        extra = [*only, *(["--backbone", backbone] if backbone != "classical-patch" else [])] if i == 0 else later
+        publish_s[backbone] = round(histscene("baseline", "publish", args.scene, "--root", root, "--split", split,
+                                              "--out", str(args.out), *extra), 1)  # fmt: skip
+        commands.append(f"histscene baseline publish {args.scene} --split {split} --out leaderboards {' '.join(extra)}")
     histscene("table3", args.scene, "--root", root, "--out", str(args.out))
     from histscene.layout import SceneLayout
     from histscene.review.table3 import table3_rows
 
-    command = f"histscene baseline publish {args.scene} --split {split} --out leaderboards {' '.join(only)}".strip()
     board = {
-        "command": command,
+        "commands": [c.strip() for c in commands],
         "scene": args.scene,
         "split": split,
         "units": "MTE: mean camera-centre distance (m, ENU) over localised queries; MAE: mean rotation error (°)",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {load_before:.1f} at the start and "
         f"{os.getloadavg()[0]:.1f} at the end",
-        "publish_seconds": round(publish_s, 1),
+        "publish_seconds": publish_s,  # per backbone
         "methods": leaderboard_figures(args.out, args.scene),
     }
     (row,) = table3_rows([SceneLayout.of(args.scene, root)])

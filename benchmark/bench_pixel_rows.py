@@ -12,7 +12,9 @@ benchmark/results/pixel_rows_<scene>.json, with the load average (a shared machi
 ``--translator`` is the translation preset of the pixel rows and the token CycleGAN's preset of the
 ``histrenerf`` rows. With ``no_adaptation`` among the rows, every other row also gets its gain over it: the
 relative fall of MTE and MAE, ``1 - row / no_adaptation``, over the queries both localised, with a paired
-bootstrap interval (queries resampled, seeded) and whether that interval excludes 0.
+bootstrap interval (queries resampled, seeded) and whether that interval excludes 0. ``--reuse`` scores the
+predictions a row already has (``histscene baseline publish`` writes them in the same place) when their metadata
+names the same presets, instead of running the row again.
 """
 
 from __future__ import annotations
@@ -41,6 +43,11 @@ def main() -> None:
         help="token CycleGAN fields replaced in the histrenerf rows (e.g. r1_gamma=10); the rows are then named "
         "<row>-<field><value>",
     )  # fmt: skip
+    ap.add_argument(
+        "--reuse", action="store_true",
+        help="score a row's existing predictions (e.g. from `histscene baseline publish`) instead of running it again "
+        "when they were made with the same presets; its wall_s is then null",
+    )  # fmt: skip
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     overrides = {}
@@ -58,7 +65,8 @@ def main() -> None:
         name = row + own
         rows[name] = run_row(layout, row, localiser=args.localiser, translator=args.translator, inerf=args.inerf,
                              min_images=args.min_images, backbone=args.backbone,
-                             cyclegan_overrides=overrides if own else None, suffix=own)  # fmt: skip
+                             cyclegan_overrides=overrides if own else None, suffix=own,
+                             reuse=args.reuse)  # fmt: skip
         print(name, rows[name], flush=True)
     tag = backbone_tag(args.backbone)
     gains = {n: paired_gain(layout.dir / "eval" / f"no_adaptation{tag}", layout.dir / "eval" / f"{n}{tag}")
@@ -83,7 +91,7 @@ def backbone_tag(backbone: str) -> str:
 
 def run_row(
     layout, name: str, *, localiser: str, translator: str, inerf: str = "cpu", min_images=None,
-    backbone: str = "classical-patch", cyclegan_overrides: dict | None = None, suffix: str = "",
+    backbone: str = "classical-patch", cyclegan_overrides: dict | None = None, suffix: str = "", reuse: bool = False,
 ) -> dict:  # fmt: skip
     """One row through ``baselines.registry.run_baseline`` and ``histscene.evaluation.evaluate`` (predictions in
     ``<scene>/predictions/<row>[@<backbone>].json``, scores in ``<scene>/eval/<row>[@<backbone>]/``): MTE (m),
@@ -104,13 +112,17 @@ def run_row(
         kw["inerf_preset"] = inerf
     t0 = time.perf_counter()
     tag = backbone_tag(backbone)
-    out = run_baseline(name, layout, out=layout.dir / "predictions" / f"{name}{suffix}{tag}.json", **kw)
+    out = layout.dir / "predictions" / f"{name}{suffix}{tag}.json"
+    reused = reuse and out.exists() and _same_presets(out, localiser, translator, inerf, name)
+    if not reused:
+        run_baseline(name, layout, out=out, label=out.stem, **kw)
     s = evaluate(out, root=layout.dir.parent, out_dir=layout.dir / "eval" / f"{name}{suffix}{tag}")["scenes"][
         layout.name
     ]
     meta = json.loads(out.read_text())["metadata"]
     return {
-        "wall_s": round(time.perf_counter() - t0, 1),
+        "wall_s": None if reused else round(time.perf_counter() - t0, 1),
+        "reused_predictions": reused,
         "queries": s["queries"],
         "localised": s["localised"],
         "mte_m": s["mte"],
@@ -126,6 +138,17 @@ def run_row(
         "inerf": {k: v for k, v in meta.get("inerf", {}).items() if k != "per_query"} or None,
         "inerf_seconds_per_query": [r.get("seconds") for r in meta.get("inerf", {}).get("per_query", {}).values()],
     }
+
+
+def _same_presets(predictions: Path, localiser: str, translator: str, inerf: str, name: str) -> bool:
+    """Whether an existing predictions file of row ``name`` was made with these presets (its metadata)."""
+    meta = json.loads(predictions.read_text())["metadata"]
+    made = meta.get("translator") or meta.get("token_cyclegan") or {}
+    return (
+        meta.get("localiser_preset") == localiser
+        and (name.startswith("no_adaptation") or made.get("preset") == translator)
+        and (not name.endswith("+inerf") or meta.get("inerf", {}).get("preset") == inerf)
+    )
 
 
 def _runtimes(predictions: Path) -> dict | None:
