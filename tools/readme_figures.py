@@ -237,9 +237,16 @@ def leaderboard(results: Path) -> str:
         mae = f"**{mae}**" if v["mae_deg"] == best_mae else mae
         rows.append(f"| {name} | {mte} | {mae} | {v['coverage_pct']:.1f} |")
     n = "/".join(str(q) for q in sorted(queries))
+    commands = b.get("commands") or [b["command"]]
+    backbones = list(b.get("publish_seconds", {})) if isinstance(b.get("publish_seconds"), dict) else []
+    flag = f" --backbones {' '.join(backbones)}" if len(backbones) > 1 else ""
+    later_only = commands[1].partition(" --only ")[2] if len(commands) > 1 else ""
+    flag += f" --backbone-only {later_only}" if later_only else ""
+    runs = " and ".join(f"`{c}`" for c in commands)
     return (
-        f"**Leaderboard** (`leaderboards/`, regenerated with `python benchmark/bench_leaderboard.py --root ROOT` on a "
-        f"built demo, which runs `{b['command']}`; `leaderboard_demo.json`): the baselines on the demo's "
+        f"**Leaderboard** (`leaderboards/`, regenerated with `python benchmark/bench_leaderboard.py --root ROOT{flag}` "
+        f"on a built demo, which runs {runs}; `leaderboard_demo.json`; a row `<baseline>@<backbone>` is that "
+        "baseline on another patch backbone than its default `classical-patch`): the baselines on the demo's "
         f"test split ({n} queries) scored against the *exact* demo poses (`gt/test-exact.json`, written by the "
         "audit):\n"
         "\n| method | demo MTE (m) | demo MAE (°) | demo coverage (%) |\n|---|---:|---:|---:|\n"
@@ -381,12 +388,49 @@ def reference_method(results: Path) -> str:
         f"Its gain over no adaptation, paired over the {g['queries_both_localised']} queries both localised: MTE "
         f"{_gain(g['mte'])}, MAE {_gain(g['mae'])} (target: 16 % on both; a negative gain is a loss). Localisation "
         f"takes {rt:.2f} s per query (median). What limits both rows is the localiser on these tokens, not the "
-        "adaptation (docs/ADAPTATION.md).\n\n"
+        "adaptation: neither has a lower MTE than the chance row `mean_pose` (*Against chance* below; "
+        "docs/ADAPTATION.md).\n\n"
         "The same two rows with the historic photos' photographic defects scaled (`python "
         "benchmark/bench_degradation.py`, `degradation_demo_cpu.json`; 0: an ideal monochrome print of the same view, "
         "1: the demo as generated; one localiser for all, the token CycleGAN trained per strength):\n"
         "\n| strength | no adaptation MTE (m) / MAE (°) | HistReNeRF MTE (m) / MAE (°) | gain MTE / MAE (%) |\n"
         "|---|---:|---:|---:|\n" + "\n".join(rows) + "\n"
+    )
+
+
+def chance(results: Path) -> str:
+    """The leaderboard's rows against the chance row mean_pose (chance_demo_leaderboard.json, and the token
+    CycleGAN seeds in chance_demo_efficientnet-lite0.json; from bench_chance.py)."""
+    d = _load(results, "chance_demo_leaderboard.json")
+    seeds = _load(results, "chance_demo_efficientnet-lite0.json")["rows"]
+    mp, rnd = d["rows"]["mean_pose"], d["random_azimuth_mte_m"]
+    rows = [
+        f"| {name} | {r['mte_m']:.1f} | {r['mean_pose_mte_same_queries_m']:.1f} | {r['mae_deg']:.1f} | "
+        f"{r['radius_m']:.1f} | {r['azimuth_error_deg']:.1f} |"
+        for name, r in d["rows"].items()
+    ]
+    r1 = [r for name, r in seeds.items() if name.startswith("histrenerf-r1_gamma10")]
+    below = [n for n, r in d["rows"].items() if n != "mean_pose" and r["mte_m"] < r["mean_pose_mte_same_queries_m"]]
+    verdict = (
+        f"Rows with a lower MTE than `mean_pose` on their queries: {', '.join(below)}."
+        if below
+        else "No row here has a lower MTE than `mean_pose` on its queries (`sift_pnp`, the registration's own "
+        "machinery, is left out)."
+    )
+    span = lambda key: f"{min(r[key] for r in r1):.1f}–{max(r[key] for r in r1):.1f}"  # noqa: E731
+    return (
+        "**Against chance** (`python benchmark/bench_chance.py --scene demo --root ROOT --tag leaderboard --rows "
+        "...`, `chance_demo_leaderboard.json`, [docs/ADAPTATION.md](docs/ADAPTATION.md)): the leaderboard's rows "
+        "beside `mean_pose`, which puts every query at the contemporary cameras' mean pose without looking at the "
+        f"photo (MTE {mp['mte_m']:.1f} m, MAE {mp['mae_deg']:.1f}°); each true camera turned to a random side of the "
+        f"landmark would score {rnd:.1f} m. *mean_pose over the same queries*: its MTE (m) on the queries the row "
+        "localised. *Radius*: the centres' mean horizontal distance (m) from the middle of the contemporary cameras "
+        f"(the truth's: {mp['true_radius_m']:.1f} m). *Azimuth error*: the mean angle (°) about that middle between "
+        f"predicted and true centre (90° for a random side). {verdict} Five token CycleGAN seeds with the R1 penalty "
+        f"on EfficientNet-Lite0 tokens (`chance_demo_efficientnet-lite0.json`): radius {span('radius_m')} m, azimuth "
+        f"error {span('azimuth_error_deg')}°, MTE {span('mte_m')} m.\n"
+        "\n| row | MTE (m) | mean_pose over the same queries (m) | MAE (°) | radius (m) | azimuth error (°) |\n"
+        "|---|---:|---:|---:|---:|---:|\n" + "\n".join(rows) + "\n"
     )
 
 
@@ -429,15 +473,23 @@ def pixel_baselines(results: Path) -> str:
     return (
         "**Pixel-space baselines and iNeRF** (`python benchmark/bench_pixel_rows.py --scene demo --rows no_adaptation "
         "no_adaptation+inerf cyclegan cyclegan+inerf cut cut+inerf unit unit+inerf munit munit+inerf --localiser cpu "
-        "--translator cpu`, `pixel_rows_demo.json`, [docs/ADAPTATION.md](docs/ADAPTATION.md)): the default demo's "
+        f"--translator cpu{' --reuse' if all(r.get('reused_predictions') for r in rows.values()) else ''}`, "
+        "`pixel_rows_demo.json`, [docs/ADAPTATION.md](docs/ADAPTATION.md)): the default demo's "
         f"{n} test queries against the exact truth; each translator `cpu` trained on the demo (one thread), then the "
         "same `classical-patch` tokens and `cpu` localiser as no adaptation. Gain: `1 - row / no adaptation` of MTE "
         "and MAE over the queries both localised, with its paired 95 % bootstrap interval (positive: the row helps). "
-        "Training: the translator's wall minutes on one thread while other jobs shared the 2 cores (load average "
-        f"{d['load_average_1min']['start']:.1f} at the start, {d['load_average_1min']['end']:.1f} at the end). iNeRF: "
-        "refinements whose grey loss fell, the median move, the median and slowest seconds per query (the same load; "
-        "`inerf_demo_cpu.json` times it alone).\n"
-        "\n| row | MTE (m) [95 %] | MAE (°) [95 %] | gain MTE / MAE (%) [95 %] | training (min) | iNeRF: loss fell, "
+        + (
+            "The rows were run by the leaderboard's publish and scored again here (`--reuse`); training: the "
+            "translator's wall minutes on one thread in that publish, with one other job on the 2 cores. iNeRF: "
+            "refinements whose grey loss fell, the median move, the median and slowest seconds per query (the same "
+            "run; `inerf_demo_cpu.json` times it alone).\n"
+            if all(r.get("reused_predictions") for r in rows.values())
+            else "Training: the translator's wall minutes on one thread while other jobs shared the 2 cores (load "
+            f"average {d['load_average_1min']['start']:.1f} at the start, {d['load_average_1min']['end']:.1f} at the "
+            "end). iNeRF: refinements whose grey loss fell, the median move, the median and slowest seconds per query "
+            "(the same load; `inerf_demo_cpu.json` times it alone).\n"
+        )
+        + "\n| row | MTE (m) [95 %] | MAE (°) [95 %] | gain MTE / MAE (%) [95 %] | training (min) | iNeRF: loss fell, "
         "moved, s per query (median / max) |\n|---|---:|---:|---:|---:|---|\n" + "\n".join(lines) + "\n"
     )
 
@@ -481,7 +533,7 @@ def localiser_backbones(results: Path) -> str:
 
 BLOCKS = (
     build_demo, real_photographs, leaderboard, table3, validation_trust, target_filter, evaluator, neural,
-    reference_method, localiser_backbones, pixel_baselines,
+    reference_method, chance, localiser_backbones, pixel_baselines,
 )  # fmt: skip
 
 
