@@ -16,6 +16,11 @@ def register(sub) -> None:
     run.add_argument("--root", help="parent folder of scene folders")
     run.add_argument("--split", default="test")
     run.add_argument("-o", "--out", type=Path, help="predictions file (default: <scene>/predictions/<name>.json)")
+    run.add_argument(
+        "--backbone",
+        help="patch backbone of a neural baseline (default: classical-patch); the method is then named "
+        "<name>@<backbone>",
+    )
     run.set_defaults(func=_run)
     pub = verbs.add_parser("publish", help="run every baseline on a scene, score them, write the leaderboard")
     pub.add_argument("scene", help="scene name (a folder under --root)")
@@ -50,10 +55,17 @@ def _list(args) -> int:
 
 
 def _run(args) -> int:
-    from baselines.registry import run_baseline
+    from baselines.registry import DEFAULT_BACKBONE, NEEDS_NEURAL_SCENE, run_baseline
+    from histscene.errors import HistsceneError
     from histscene.layout import SceneLayout
 
-    out = run_baseline(args.name, SceneLayout.of(args.scene, args.root), split=args.split, out=args.out)
+    options, label = {}, None
+    if args.backbone and args.backbone != DEFAULT_BACKBONE:
+        if args.name not in NEEDS_NEURAL_SCENE:
+            raise HistsceneError(f"--backbone: baseline {args.name!r} uses no patch backbone")
+        options, label = {"backbone": args.backbone}, f"{args.name}@{args.backbone}"
+    layout = SceneLayout.of(args.scene, args.root)
+    out = run_baseline(args.name, layout, split=args.split, out=args.out, label=label, **options)
     root = f" --root {args.root}" if args.root else ""
     print(f"predictions written to {out}\nscore them with: histscene eval {out}{root}")
     return 0

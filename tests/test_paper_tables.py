@@ -155,3 +155,31 @@ def test_publish_with_another_backbone_adds_tagged_rows_beside_the_earlier_ones(
     rows = {line.split(" | ")[0].removeprefix("| "): line.split(" | ")[1] for line in
             (out / "README.md").read_text().splitlines() if line.startswith("| cyclegan")}  # fmt: skip
     assert rows == {"cyclegan": "**1.000**", "cyclegan@xfeat": "3.000"}  # best in bold
+
+
+def test_baseline_run_with_a_backbone_names_the_method_and_refuses_a_baseline_without_one(
+    tmp_path, monkeypatch, capsys
+):
+    from baselines import registry
+    from histscene.cli import main
+    from histscene.evaluation import load_predictions
+
+    gt = make_scene(tmp_path / "root", n=4)
+    seen = []
+
+    def fake(name):
+        def predict(*, layout, split="test", **options):
+            seen.append((name, options))
+            return registry.BaselineOutput(poses=dict(gt))
+
+        return predict
+
+    monkeypatch.setattr(registry, "get_baseline", fake)
+    root = str(tmp_path / "root")
+    assert main(["baseline", "run", "no_adaptation", "demo", "--root", root, "--backbone", "xfeat"]) == 0
+    assert seen == [("no_adaptation", {"backbone": "xfeat"})]
+    pred = tmp_path / "root" / "demo" / "predictions" / "no_adaptation@xfeat.json"
+    assert load_predictions(pred).method == "no_adaptation@xfeat"
+    assert main(["baseline", "run", "sift_pnp", "demo", "--root", root, "--backbone", "xfeat"]) != 0
+    assert "'sift_pnp' uses no patch backbone" in capsys.readouterr().err
+    assert len(seen) == 1  # refused before running
