@@ -14,6 +14,12 @@ image centre and the contemporary frames' median horizontal field of view (recor
 start pose outside the scene box is not refined (the row's pose is kept, the reason recorded). Per query the
 metadata records whether the loss fell and how far the pose moved (m, deg).
 
+*resample* (the control of the pixel rows, not in the paper): the query is only resampled to the scale the
+translators work at (the shorter side of the ``translator_preset`` CycleGAN's images, 128 px at ``cpu``, by
+area averaging, as a translator's input is) and goes through the same backbone and localiser; no model is trained.
+A pixel row's difference from *no_adaptation* is the translation's and the resampling's together; its difference
+from *resample* is the translation's alone.
+
 All of them need the neural scene (`histscene neural <scene>`); without one they stop before training anything.
 """
 
@@ -237,3 +243,40 @@ def _row(model: str, inerf: bool):
 
 cyclegan, cut, unit, munit = (_row(m, False) for m in ("cyclegan", "cut", "unit", "munit"))
 cyclegan_inerf, cut_inerf, unit_inerf, munit_inerf = (_row(m, True) for m in ("cyclegan", "cut", "unit", "munit"))
+
+
+def predict_resample(
+    *,
+    layout: SceneLayout,
+    split: str = "test",
+    preset: str = "cpu",
+    translator_preset: str = "cpu",
+    backbone: str = "classical-patch",
+) -> BaselineOutput:
+    """The query resampled to the translators' scale, then the no_adaptation localiser (module docstring)."""
+    from histscene.adapt.pixel import get_preset as translator_config
+    from histscene.adapt.pixel.train import prepare
+
+    require_neural_scene(layout)
+    scene = Scene.open(layout.name, layout.dir.parent, split=split)
+    cfg = translator_config("cyclegan", translator_preset)
+    multiple = 2**cfg.downsamplings
+
+    def resample(image: np.ndarray) -> np.ndarray:
+        x = prepare(image, cfg.size, multiple).permute(1, 2, 0).numpy()
+        return ((x + 1) * 127.5).clip(0, 255).round().astype(np.uint8)
+
+    poses, reasons, extras, meta = localise_queries(scene, preset, backbone, translate=resample)
+    metadata = {
+        "method": "the query resampled to the translators' scale (no translation) + IFFNeRF-style ray-query localiser",
+        "resampled": {"short_side_px": cfg.size, "multiple_px": multiple, "as": f"cyclegan preset {cfg.name!r}"},
+        **meta,
+        "runtime_s": "per query: resampling + token grid + ray scoring + pose",
+        "caveat": "the control of the pixel rows: what their resolution alone changes",
+    }
+    return BaselineOutput(poses=poses, reasons=reasons, extras=extras, metadata=metadata)
+
+
+predict_resample.summary = (
+    "Control of the Img. rows: the query only resampled to the translators' scale, then the no_adaptation localiser"
+)

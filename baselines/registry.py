@@ -34,6 +34,7 @@ BASELINES: dict[str, str] = {
     "cut": "baselines.pixel:cut",
     "unit": "baselines.pixel:unit",
     "munit": "baselines.pixel:munit",
+    "resample": "baselines.pixel:predict_resample",  # their control: the query resampled to their scale only
     # HistReNeRF (paper Sec. 3.3): the query's tokens adapted by the embedding-space CycleGAN, then that localiser
     "histrenerf": "baselines.histrenerf:histrenerf",
     # the same rows refined by iNeRF against the TensoRF render (histscene.localise.inerf)
@@ -51,7 +52,9 @@ GROUND_TRUTH_PIPELINE: frozenset[str] = frozenset({"sift_pnp"})
 PIXEL_BASELINES = ("cyclegan", "cut", "unit", "munit")  # image translation before the localiser
 # the patch backbone of the neural baselines when none is given: DINOv2's weights do not load offline
 DEFAULT_BACKBONE = "classical-patch"
-NEEDS_NEURAL_SCENE = {"no_adaptation", "histrenerf", *PIXEL_BASELINES} | {n for n in BASELINES if n.endswith("+inerf")}
+NEEDS_NEURAL_SCENE = {"no_adaptation", "resample", "histrenerf", *PIXEL_BASELINES} | {
+    n for n in BASELINES if n.endswith("+inerf")
+}
 
 
 @dataclass(kw_only=True)

@@ -13,7 +13,8 @@ from histscene.layout import SceneLayout
 
 pytestmark = pytest.mark.slow
 
-ROWS = [*PIXEL_BASELINES, *(f"{n}+inerf" for n in ("no_adaptation", *PIXEL_BASELINES))]  # histrenerf: its own file
+# histrenerf: its own file
+ROWS = [*PIXEL_BASELINES, "resample", *(f"{n}+inerf" for n in ("no_adaptation", *PIXEL_BASELINES))]
 TINY = {"preset": "tiny", "translator_preset": "tiny"}
 INERF = {"inerf_preset": "tiny", "inerf_steps": 3}
 
@@ -47,6 +48,11 @@ def test_pixel_and_inerf_rows_write_predictions(tiny_neural, tmp_path, name):
         assert len(saved) == len(queries)
         if model == "munit":
             assert "not sampled" in meta["translator"]["style"]
+    if name == "resample":  # the control: the translators' scale, no model
+        from histscene.adapt.pixel import get_preset
+
+        assert meta["resampled"]["short_side_px"] == get_preset("cyclegan", "tiny").size and "translator" not in meta
+        assert not list((tiny_neural.dir / "adapt").glob("resample*"))
     if name.endswith("+inerf"):
         rec = meta["inerf"]
         assert "grey" in rec["compare"] and "assumed" in rec["intrinsics"]
