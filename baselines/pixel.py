@@ -269,7 +269,7 @@ def predict_resample(
     poses, reasons, extras, meta = localise_queries(scene, preset, backbone, translate=resample)
     metadata = {
         "method": "the query resampled to the translators' scale (no translation) + IFFNeRF-style ray-query localiser",
-        "resampled": {"short_side_px": cfg.size, "multiple_px": multiple, "as": f"cyclegan preset {cfg.name!r}"},
+        "resampled": {"short_side_px": cfg.size, "multiple_px": multiple, "preset": cfg.name, "as": "the cyclegan's"},
         **meta,
         "runtime_s": "per query: resampling + token grid + ray scoring + pose",
         "caveat": "the control of the pixel rows: what their resolution alone changes",

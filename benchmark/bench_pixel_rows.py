@@ -143,7 +143,7 @@ def run_row(
 def _same_presets(predictions: Path, localiser: str, translator: str, inerf: str, name: str) -> bool:
     """Whether an existing predictions file of row ``name`` was made with these presets (its metadata)."""
     meta = json.loads(predictions.read_text())["metadata"]
-    made = meta.get("translator") or meta.get("token_cyclegan") or {}
+    made = meta.get("translator") or meta.get("token_cyclegan") or meta.get("resampled") or {}
     return (
         meta.get("localiser_preset") == localiser
         and (name.startswith("no_adaptation") or made.get("preset") == translator)
