@@ -412,7 +412,9 @@ def chance(results: Path) -> str:
     r1 = [r for name, r in seeds.items() if name.startswith("histrenerf-r1_gamma10")]
     below = [n for n, r in d["rows"].items() if n != "mean_pose" and r["mte_m"] < r["mean_pose_mte_same_queries_m"]]
     verdict = (
-        f"Rows with a lower MTE than `mean_pose` on their queries: {', '.join(below)}."
+        f"Rows with a lower MTE than `mean_pose` on their queries: {', '.join(below)}; their centres lie "
+        f"{min(d['rows'][n]['radius_m'] for n in below):.1f}–{max(d['rows'][n]['radius_m'] for n in below):.1f} m "
+        "from the middle."
         if below
         else "No row here has a lower MTE than `mean_pose` on its queries (`sift_pnp`, the registration's own "
         "machinery, is left out)."
@@ -434,13 +436,11 @@ def chance(results: Path) -> str:
     )
 
 
-PIXEL_ROWS = ("no_adaptation", "cyclegan", "cut", "unit", "munit")
+PIXEL_ROWS = ("no_adaptation", "resample", "cyclegan", "cut", "unit", "munit", "histrenerf")
 
 
-def pixel_baselines(results: Path) -> str:
-    """Table 2's pixel-space rows and every row's ``+inerf`` on the default demo (pixel_rows_demo.json from
-    bench_pixel_rows.py), with each row's paired gain over no adaptation."""
-    d = _load(results, "pixel_rows_demo.json")
+def _pixel_lines(d: dict) -> list[str]:
+    """The table lines of a bench_pixel_rows.py results file: each row of PIXEL_ROWS and its +inerf present."""
     rows, gains = d["rows"], d["gain_over_no_adaptation"]
     lines = []
     for base in PIXEL_ROWS:
@@ -469,6 +469,20 @@ def pixel_baselines(results: Path) -> str:
                 f"| {name} | {r['mte_m']:.2f} {_ci(r['ci95']['mte_m'], 1)} | {r['mae_deg']:.1f} "
                 f"{_ci(r['ci95']['mae_deg'], 1)} | {gain} | {train} | {ine} |"
             )
+    return lines
+
+
+def pixel_baselines(results: Path) -> str:
+    """Table 2's pixel-space rows and every row's ``+inerf`` on the default demo (pixel_rows_demo.json from
+    bench_pixel_rows.py), with each row's paired gain over no adaptation."""
+    d = _load(results, "pixel_rows_demo.json")
+    rows = d["rows"]
+    eff = _load(results, "pixel_rows_demo_efficientnet-lite0.json")
+    eff_rows = " ".join(n for n in eff["rows"])
+    header = (
+        "\n| row | MTE (m) [95 %] | MAE (°) [95 %] | gain MTE / MAE (%) [95 %] | training (min) | iNeRF: loss fell, "
+        "moved, s per query (median / max) |\n|---|---:|---:|---:|---:|---|\n"
+    )
     n = rows["no_adaptation"]["queries"]
     return (
         "**Pixel-space baselines and iNeRF** (`python benchmark/bench_pixel_rows.py --scene demo --rows no_adaptation "
@@ -489,8 +503,15 @@ def pixel_baselines(results: Path) -> str:
             "end). iNeRF: refinements whose grey loss fell, the median move, the median and slowest seconds per query "
             "(the same load; `inerf_demo_cpu.json` times it alone).\n"
         )
-        + "\n| row | MTE (m) [95 %] | MAE (°) [95 %] | gain MTE / MAE (%) [95 %] | training (min) | iNeRF: loss fell, "
-        "moved, s per query (median / max) |\n|---|---:|---:|---:|---:|---|\n" + "\n".join(lines) + "\n"
+        + header
+        + "\n".join(_pixel_lines(d))
+        + "\n\nThe same rows on EfficientNet-Lite0 tokens (`python benchmark/bench_pixel_rows.py --scene demo --rows "
+        f"{eff_rows} --localiser cpu --translator cpu --backbone efficientnet-lite0 --reuse --out "
+        "benchmark/results/pixel_rows_demo_efficientnet-lite0.json`, the same translators): `resample`, the query "
+        "only resampled to the translators' 128 px, is the control of the translations.\n"
+        + header
+        + "\n".join(_pixel_lines(eff))
+        + "\n"
     )
 
 
