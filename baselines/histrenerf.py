@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 
 from baselines.pixel import localise_queries, refine_all, require_neural_scene
-from baselines.registry import BaselineOutput
+from baselines.registry import DEFAULT_BACKBONE, BaselineOutput
 from histscene.data import Scene
 from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
@@ -35,7 +35,7 @@ def predict_histrenerf(
     preset: str = "cpu",
     cyclegan_preset: str = "cpu",
     cyclegan_overrides: dict | None = None,
-    backbone: str = "classical-patch",
+    backbone: str = DEFAULT_BACKBONE,
     overwrite: bool = False,
     inerf: bool = False,
     inerf_preset: str = "cpu",

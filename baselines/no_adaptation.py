@@ -11,13 +11,13 @@ The rotation assumes no roll (histscene.localise.pose).
 from __future__ import annotations
 
 from baselines.pixel import localise_queries
-from baselines.registry import BaselineOutput
+from baselines.registry import DEFAULT_BACKBONE, BaselineOutput
 from histscene.data import Scene
 from histscene.layout import SceneLayout
 
 
 def predict(
-    *, layout: SceneLayout, split: str = "test", preset: str = "cpu", backbone: str = "classical-patch"
+    *, layout: SceneLayout, split: str = "test", preset: str = "cpu", backbone: str = DEFAULT_BACKBONE
 ) -> BaselineOutput:
     scene = Scene.open(layout.name, layout.dir.parent, split=split)
     poses, reasons, extras, meta = localise_queries(scene, preset, backbone)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.registry import BaselineOutput
+from baselines.registry import DEFAULT_BACKBONE, BaselineOutput
 from histscene.data import Scene
 from histscene.errors import HistsceneError
 from histscene.layout import SceneLayout
@@ -164,7 +164,7 @@ def predict_pixel(
     preset: str = "cpu",
     translator_preset: str = "cpu",
     translator_overrides: dict | None = None,
-    backbone: str = "classical-patch",
+    backbone: str = DEFAULT_BACKBONE,
     inerf: bool = False,
     inerf_preset: str = "cpu",
     inerf_steps: int | None = None,
@@ -212,7 +212,7 @@ def predict_no_adaptation_inerf(
     layout: SceneLayout,
     split: str = "test",
     preset: str = "cpu",
-    backbone: str = "classical-patch",
+    backbone: str = DEFAULT_BACKBONE,
     inerf_preset: str = "cpu",
     inerf_steps: int | None = None,
 ) -> BaselineOutput:
@@ -251,7 +251,7 @@ def predict_resample(
     split: str = "test",
     preset: str = "cpu",
     translator_preset: str = "cpu",
-    backbone: str = "classical-patch",
+    backbone: str = DEFAULT_BACKBONE,
 ) -> BaselineOutput:
     """The query resampled to the translators' scale, then the no_adaptation localiser (module docstring)."""
     from histscene.adapt.pixel import get_preset as translator_config
