@@ -179,6 +179,31 @@ def test_smoke_tiny_preset_shapes_loss_falls_and_checkpoint_roundtrip(tmp_path):
     assert all(torch.equal(p, q) for p, q in zip(once.model.parameters(), twice.model.parameters(), strict=True))
 
 
+def test_training_threads_are_the_preset_s_whatever_the_caller_set():
+    """With cpu_threads set, the weights are the same under any caller's thread count (without it, 1 and 2
+    threads give weights up to 5e-3 apart after 20 steps on this machine), and the caller's count comes back."""
+    cache = _analytic_cache(num_points=300)
+    cams = synthetic.cameras(12, 64, 48)
+    tokens = np.random.default_rng(0).normal(size=(len(cams), 16, 16, 64)).astype(np.float32)
+    centres = np.array([p.centre for _, p, _ in cams])
+    cfg = dataclasses.replace(get_preset("cpu"), steps=10, images_per_step=8, device="cpu")
+    assert get_preset("cpu").cpu_threads == 1 and get_preset("tiny").cpu_threads == 1
+    before = torch.get_num_threads()
+
+    def weights(caller_threads, config):
+        torch.set_num_threads(caller_threads)
+        try:
+            trained = train_localiser(tokens, centres, cache, config, down=DOWN)
+            assert torch.get_num_threads() == caller_threads
+        finally:
+            torch.set_num_threads(before)
+        return torch.cat([p.detach().flatten() for p in trained.model.parameters()])
+
+    assert torch.equal(weights(1, cfg), weights(2, cfg))
+    free = dataclasses.replace(cfg, cpu_threads=None)  # torch's default: the caller's count decides
+    assert cfg.digest() == free.digest()  # a runtime setting: existing checkpoints keep their digest
+
+
 def test_layout_query_context_sees_the_whole_image_and_roundtrips(tmp_path):
     from histscene.errors import HistsceneError
 

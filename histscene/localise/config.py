@@ -54,6 +54,9 @@ class LocaliserConfig:
     inference_rays: int | None = None  # rays scored at inference (seeded subset of the cache); None: all
     seed: int = 0  # seeds the initialisation, the image and ray draws
     device: str | None = None  # torch device; None: CUDA when available, else the CPU
+    # torch intra-op threads while training on the CPU; None: torch's default. The trained weights depend on the
+    # thread count (the order of floating-point sums), so a fixed count gives the same weights on any machine
+    cpu_threads: int | None = None
 
     def __post_init__(self):
         if self.query_context not in QUERY_CONTEXTS:
@@ -66,7 +69,7 @@ class LocaliserConfig:
 
     def digest(self) -> str:
         """Hash of the fields that change the trained weights (not the pose-recovery or inference fields)."""
-        skip = {"name", "top_k", "inference_rays", "device"}
+        skip = {"name", "top_k", "inference_rays", "device", "cpu_threads"}
         d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
         if d["query_context"] == "none":  # checkpoints from before the option keep their digest
             d.pop("query_context")
@@ -78,12 +81,12 @@ PRESETS: dict[str, LocaliserConfig] = {
     # tests: a few seconds on one core
     "tiny": LocaliserConfig(
         name="tiny", hidden=32, width=16, steps=40, images_per_step=4, rays_per_step=512, top_k=16,
-        origin_freqs=4, direction_freqs=4, colour_freqs=2, token_pos_freqs=2,
+        origin_freqs=4, direction_freqs=4, colour_freqs=2, token_pos_freqs=2, cpu_threads=1,
     ),
     # a 2-core CPU (METHOD.md: width 128, ray features once per step, cached tokens, 8-16 images per step)
     "cpu": LocaliserConfig(
         name="cpu", hidden=128, width=128, steps=600, images_per_step=8, rays_per_step=8192, top_k=100,
-        inference_rays=None,
+        inference_rays=None, cpu_threads=1,
     ),
     # IFFNeRF paper scale, for a GPU
     "full": LocaliserConfig(name="full"),

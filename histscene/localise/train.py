@@ -75,7 +75,18 @@ def train_localiser(
     log_every: int = 10,
 ) -> TrainedLocaliser:
     """Train on M frames: ``tokens`` (M, H, W, C) float32, camera ``centres`` (M, 3) ENU m, the candidate-ray
-    ``cache`` (histscene.neural.rays.RayCache). ``down`` (3,): the frames' mean image-down direction."""
+    ``cache`` (histscene.neural.rays.RayCache). ``down`` (3,): the frames' mean image-down direction. On the CPU
+    with ``cfg.cpu_threads`` set, torch uses that many threads while training (restored afterwards)."""
+    threads = torch.get_num_threads()
+    if cfg.cpu_threads and _pick_device(cfg).type == "cpu":
+        torch.set_num_threads(cfg.cpu_threads)
+    try:
+        return _train(tokens, centres, cache, cfg, down=down, backbone=backbone, log_every=log_every)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(tokens, centres, cache, cfg: LocaliserConfig, *, down, backbone, log_every) -> TrainedLocaliser:
     tokens = np.asarray(tokens, np.float32)
     if tokens.ndim != 4 or len(tokens) != len(centres) or len(tokens) == 0:
         raise HistsceneError(f"tokens {tokens.shape} and centres {np.shape(centres)}: need (M, H, W, C) and (M, 3)")
