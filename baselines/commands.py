@@ -55,15 +55,13 @@ def _list(args) -> int:
 
 
 def _run(args) -> int:
-    from baselines.registry import DEFAULT_BACKBONE, NEEDS_NEURAL_SCENE, run_baseline
+    from baselines.registry import DEFAULT_BACKBONE, NEEDS_NEURAL_SCENE, backbone_row, run_baseline
     from histscene.errors import HistsceneError
     from histscene.layout import SceneLayout
 
-    options, label = {}, None
-    if args.backbone and args.backbone != DEFAULT_BACKBONE:
-        if args.name not in NEEDS_NEURAL_SCENE:
-            raise HistsceneError(f"--backbone: baseline {args.name!r} uses no patch backbone")
-        options, label = {"backbone": args.backbone}, f"{args.name}@{args.backbone}"
+    if args.backbone and args.backbone != DEFAULT_BACKBONE and args.name not in NEEDS_NEURAL_SCENE:
+        raise HistsceneError(f"--backbone: baseline {args.name!r} uses no patch backbone")
+    options, label = backbone_row(args.name, args.backbone)
     layout = SceneLayout.of(args.scene, args.root)
     out = run_baseline(args.name, layout, split=args.split, out=args.out, label=label, **options)
     root = f" --root {args.root}" if args.root else ""

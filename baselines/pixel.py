@@ -255,7 +255,7 @@ def predict_resample(
 ) -> BaselineOutput:
     """The query resampled to the translators' scale, then the no_adaptation localiser (module docstring)."""
     from histscene.adapt.pixel import get_preset as translator_config
-    from histscene.adapt.pixel.train import prepare
+    from histscene.adapt.pixel.train import prepare, to_uint8
 
     require_neural_scene(layout)
     scene = Scene.open(layout.name, layout.dir.parent, split=split)
@@ -263,8 +263,7 @@ def predict_resample(
     multiple = 2**cfg.downsamplings
 
     def resample(image: np.ndarray) -> np.ndarray:
-        x = prepare(image, cfg.size, multiple).permute(1, 2, 0).numpy()
-        return ((x + 1) * 127.5).clip(0, 255).round().astype(np.uint8)
+        return to_uint8(prepare(image, cfg.size, multiple))
 
     poses, reasons, extras, meta = localise_queries(scene, preset, backbone, translate=resample)
     metadata = {

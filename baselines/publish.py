@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from baselines.registry import BASELINES, DEFAULT_BACKBONE, NEEDS_NEURAL_SCENE, run_baseline
+from baselines.registry import BASELINES, DEFAULT_BACKBONE, NEEDS_NEURAL_SCENE, backbone_row, run_baseline
 from histscene.layout import SceneLayout
 
 log = logging.getLogger("baselines.publish")
@@ -55,9 +55,7 @@ def publish(
     names = list(names)
     out_dir = Path(out_dir)
     for name in names:
-        options, label = {}, name
-        if tagged and name in NEEDS_NEURAL_SCENE:
-            options, label = {"backbone": backbone}, f"{name}@{backbone}"
+        options, label = backbone_row(name, backbone)
         pred = run_baseline(name, layout, split=split, label=label, **options)
         result_dir = out_dir / "summaries" / label
         s = evaluate(pred, root=layout.dir.parent, scene=layout.name, split=split, out_dir=result_dir, truth=truth)

@@ -57,6 +57,14 @@ NEEDS_NEURAL_SCENE = {"no_adaptation", "resample", "histrenerf", *PIXEL_BASELINE
 }
 
 
+def backbone_row(name: str, backbone: str | None) -> tuple[dict, str]:
+    """The options and the row name of baseline ``name`` on patch ``backbone``: ``({"backbone": B}, "name@B")`` for
+    a neural baseline on another backbone than ``DEFAULT_BACKBONE``, else ``({}, name)``."""
+    if not backbone or backbone == DEFAULT_BACKBONE or name not in NEEDS_NEURAL_SCENE:
+        return {}, name
+    return {"backbone": backbone}, f"{name}@{backbone}"
+
+
 @dataclass(kw_only=True)
 class BaselineOutput:
     poses: dict[str, Pose | None]  # "<scene>/<image id>" -> cam_from_world, or None (explicit failure)

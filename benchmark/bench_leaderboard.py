@@ -72,6 +72,8 @@ def main() -> None:
     )  # fmt: skip
     ap.add_argument("--backbone-only", nargs="+", metavar="NAME", help="the baselines of the later backbones")
     args = ap.parse_args()
+    from baselines.registry import DEFAULT_BACKBONE
+
     root, split = str(args.root), "test"
     load_before = os.getloadavg()[0]  # as given: the summaries record the ground truth's path
     only = ["--only", *args.only] if args.only else []
@@ -80,7 +82,7 @@ def main() -> None:
         shutil.rmtree(args.out / "summaries")
     for i, backbone in enumerate(args.backbones):
         later = ["--backbone", backbone, *(["--only", *args.backbone_only] if args.backbone_only else [])]
-        extra = [*only, *(["--backbone", backbone] if backbone != "classical-patch" else [])] if i == 0 else later
+        extra = [*only, *(["--backbone", backbone] if backbone != DEFAULT_BACKBONE else [])] if i == 0 else later
         publish_s[backbone] = round(histscene("baseline", "publish", args.scene, "--root", root, "--split", split,
                                               "--out", str(args.out), *extra), 1)  # fmt: skip
         commands.append(f"histscene baseline publish {args.scene} --split {split} --out leaderboards {' '.join(extra)}")

@@ -86,7 +86,9 @@ def main() -> None:
 
 def backbone_tag(backbone: str) -> str:
     """The suffix of a row's predictions and scores for a backbone other than the baselines' default."""
-    return "" if backbone == "classical-patch" else f"@{backbone}"
+    from baselines.registry import DEFAULT_BACKBONE
+
+    return "" if backbone == DEFAULT_BACKBONE else f"@{backbone}"
 
 
 def run_row(

@@ -78,6 +78,12 @@ def prepare(image: np.ndarray, size: int, multiple: int = 1) -> torch.Tensor:
     return torch.from_numpy(small.astype(np.float32) / 127.5 - 1).permute(2, 0, 1).contiguous()
 
 
+def to_uint8(image: torch.Tensor) -> np.ndarray:
+    """(3, H, W) float in [-1, 1] (what ``prepare`` makes, or a translation) -> RGB uint8 (H, W, 3)."""
+    y = image.detach().permute(1, 2, 0).cpu().numpy()
+    return ((y + 1) * 127.5).clip(0, 255).round().astype(np.uint8)
+
+
 def _crops(images: list[torch.Tensor], n: int, size: int, rng: np.random.Generator) -> torch.Tensor:
     out = []
     for i in rng.choice(len(images), n, replace=len(images) < n):
@@ -103,8 +109,7 @@ class Translator:
         """RGB uint8 (H, W, 3) historic photo -> RGB uint8 contemporary-looking image at the training scale
         (shorter side ``size`` px, sides a multiple of 2^downsamplings)."""
         x = prepare(image, self.cfg.size, 2**self.cfg.downsamplings)[None].to(self.device)
-        y = self.model.translate(x)[0].permute(1, 2, 0).cpu().numpy()
-        return ((y + 1) * 127.5).clip(0, 255).round().astype(np.uint8)
+        return to_uint8(self.model.translate(x)[0])
 
 
 def train_translator(
